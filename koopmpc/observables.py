@@ -1,0 +1,529 @@
+"""Observables: the lifting functions ``z = f(y history, u history)``.
+
+Every observable maps one *episode* ``(y (T, p), u (T, m))`` to lifted states for the times
+``t = offset .. T-1`` at which its window is complete (:meth:`Observable._transform`, the
+one hook subclasses implement). The base class does everything episode-related once, for all
+observables: chunked lifting, snapshot pairs ``(z_t, z_{t+1}, u_t)`` that never straddle two
+episodes, dropping pairs touched by NaN (lost markers), and online lifting of one state from
+a measurement history (:meth:`Observable.lift`).
+
+Conventions (``DESIGN.md``): delays ``z_t = [y_t; y_{t-1}; ...; y_{t-d}]`` optionally followed
+by past inputs ``u_{t-1} ... u_{t-d_u}`` (Korda–Mezić); monomials ``z = [y; y**2; ...; y**k]``
+element-wise (the paper's Fig. conv_mono); ``C`` selects ``y_t`` from ``z``
+(:meth:`Observable.output_indices`).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from koopmpc._validation import as_array, positive_int
+from koopmpc.data import Dataset
+from koopmpc.errors import KoopmpcError
+
+DEFAULT_CHUNK_ROWS = 8192
+
+
+@dataclass(frozen=True)
+class SnapshotChunk:
+    """Snapshot pairs from one piece of one episode (rows are samples).
+
+    Attributes
+    ----------
+    Z, Z_next : ndarray, shape (K, n)
+        Lifted states at ``t`` and ``t + 1``.
+    U : ndarray, shape (K, m)
+        Inputs ``u_t`` applied between them.
+    Y, Y_next : ndarray, shape (K, p)
+        The measured outputs at ``t`` and ``t + 1`` (for error metrics).
+    n_dropped : int
+        Pairs of this piece dropped because NaN touched them.
+    """
+
+    Z: np.ndarray
+    Z_next: np.ndarray
+    U: np.ndarray
+    Y: np.ndarray
+    Y_next: np.ndarray
+    n_dropped: int
+
+
+class Observable(ABC):
+    """Base class of lifting functions; subclasses implement :meth:`_transform` and sizes."""
+
+    #: number of past samples a lifted state needs besides the current one
+    offset: int = 0
+
+    # ------------------------------------------------------------------ hooks
+    @abstractmethod
+    def n_features(self, p: int, m: int) -> int:
+        """Length ``n`` of the lifted state for ``p`` outputs and ``m`` inputs."""
+
+    @abstractmethod
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Lift one contiguous piece of an episode.
+
+        Parameters
+        ----------
+        y : ndarray, shape (T, p)
+        u : ndarray, shape (T, m), aligned with ``y`` (``u[t]`` applied after ``y[t]``)
+
+        Returns
+        -------
+        ndarray, shape (T - offset, n)
+            Row ``r`` is the lifted state at time ``t = offset + r``.
+        """
+
+    @abstractmethod
+    def _input_window(self) -> int:
+        """Number of past inputs (``u_{t-1}, ...``) a lifted state uses."""
+
+    def output_indices(self, p: int, m: int) -> np.ndarray:
+        """Positions of ``y_t`` (current measurement) inside ``z``: ``C`` selects them.
+
+        Raises
+        ------
+        KoopmpcError
+            If this observable does not contain ``y_t`` verbatim.
+        """
+        return np.arange(p)
+
+    def shift_structure(self, p: int, m: int) -> np.ndarray | None:
+        """Rows of ``z_{t+1}`` known exactly from ``[z_t; u_t]``, or None.
+
+        Returns an int array ``s`` of length ``n``: ``s[i] = -1`` when feature ``i`` of
+        ``z_{t+1}`` must be identified, else ``s[i] = j`` with ``z_{t+1}[i] = [z_t; u_t][j]``
+        (a delay shift). :func:`koopmpc.fit_hdmd` fills such rows of ``[A B]`` exactly.
+        """
+        return None
+
+    @abstractmethod
+    def to_config(self) -> dict[str, Any]:
+        """A JSON-serialisable description (arrays allowed) that :func:`observable_from_config` reads."""
+
+    # ------------------------------------------------------------------ derived sizes
+    @property
+    def history_length(self) -> int:
+        """Rows of ``y`` history (oldest first, current last) that :meth:`lift` needs."""
+        return self.offset + 1
+
+    @property
+    def input_history_length(self) -> int:
+        """Rows of past inputs (oldest first, ``u_{t-1}`` last) that :meth:`lift` needs."""
+        return self._input_window()
+
+    # ------------------------------------------------------------------ lifting
+    def lift(self, y_history: np.ndarray, u_history: np.ndarray | None = None) -> np.ndarray:
+        """Lift one state for online use.
+
+        Parameters
+        ----------
+        y_history : array_like, shape (h, p) or (p,)
+            Measurements, oldest first; the last row is the current sample ``y_t``.
+            At least :attr:`history_length` rows; older rows are ignored.
+        u_history : array_like, shape (k, m), optional
+            Inputs applied before ``y_t`` (``..., u_{t-2}, u_{t-1}``), oldest first; at least
+            :attr:`input_history_length` rows. Needed only by observables with input delays.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+        """
+        y = as_array(y_history, "y_history", ndim=(1, 2), allow_nan=True)
+        if y.ndim == 1:
+            y = y[None, :]
+        need = self.history_length
+        if y.shape[0] < need:
+            raise KoopmpcError(
+                f"y_history must have at least {need} rows (oldest first, current last) for "
+                f"{self!r}, got {y.shape[0]}"
+            )
+        y = y[-need:]
+        k_u = self.input_history_length
+        if u_history is None:
+            if k_u > 0:
+                raise KoopmpcError(f"u_history with at least {k_u} rows is required by {self!r}")
+            m = 0
+            u_past = np.zeros((0, 0))
+        else:
+            u_past = as_array(u_history, "u_history", ndim=(1, 2))
+            if u_past.ndim == 1:
+                u_past = u_past[None, :]
+            if u_past.shape[0] < k_u:
+                raise KoopmpcError(
+                    f"u_history must have at least {k_u} rows (oldest first, u_(t-1) last) for "
+                    f"{self!r}, got {u_past.shape[0]}"
+                )
+            m = u_past.shape[1]
+        # Inputs aligned with the y window: u[i] follows y[i]; the current input is unknown
+        # (NaN), and inputs older than the window uses are NaN so that any use would show.
+        u = np.full((need, m), np.nan)
+        take = min(need - 1, u_past.shape[0])
+        if take:
+            u[need - 1 - take : need - 1] = u_past[-take:]
+        z = self._transform(y, u)
+        if z.shape[0] != 1:  # pragma: no cover - guards subclass bugs
+            raise RuntimeError(f"{self!r} returned {z.shape[0]} rows for one window")
+        return z[0]
+
+    def lift_episode(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Lifted states of one episode for ``t = offset .. T-1``, shape ``(T - offset, n)``."""
+        if y.shape[0] <= self.offset:
+            return np.zeros((0, self.n_features(y.shape[1], u.shape[1])))
+        return self._transform(y, u)
+
+    def snapshot_chunks(
+        self, data: Dataset, *, chunk_rows: int = DEFAULT_CHUNK_ROWS
+    ) -> Iterator[SnapshotChunk]:
+        """Yield snapshot pairs chunk by chunk; no pair straddles two episodes.
+
+        Memory is ``O(chunk_rows * n)`` whatever the dataset's length. Pairs in which either
+        lifted state (or ``y_t``, ``y_{t+1}``) contains NaN are dropped and counted.
+        """
+        if not isinstance(data, Dataset):
+            raise KoopmpcError(f"data must be a koopmpc.Dataset, got {type(data).__name__}")
+        chunk_rows = positive_int(chunk_rows, "chunk_rows")
+        off = self.offset
+        for y, u in data.iter_arrays():
+            T = y.shape[0]
+            # pairs (t, t+1) for t = off .. T-2
+            for a in range(off, T - 1, chunk_rows):
+                b = min(a + chunk_rows, T - 1)  # pairs t in [a, b)
+                z = self._transform(y[a - off : b + 1], u[a - off : b + 1])  # rows t = a .. b
+                Z, Z_next = z[:-1], z[1:]
+                U = u[a:b]
+                Y, Y_next = y[a:b], y[a + 1 : b + 1]
+                ok = (
+                    np.isfinite(Z).all(axis=1)
+                    & np.isfinite(Z_next).all(axis=1)
+                    & np.isfinite(Y).all(axis=1)
+                    & np.isfinite(Y_next).all(axis=1)
+                )
+                n_bad = int((~ok).sum())
+                if n_bad:
+                    Z, Z_next, U, Y, Y_next = Z[ok], Z_next[ok], U[ok], Y[ok], Y_next[ok]
+                yield SnapshotChunk(Z, Z_next, U, Y, Y_next, n_bad)
+
+    def lift_dataset(self, data: Dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All snapshot pairs as matrices with samples in rows: ``(Z, Z_next, U)``.
+
+        Shapes ``(K, n)``, ``(K, n)``, ``(K, m)``. Pairs touched by NaN are dropped; pairs never
+        straddle two episodes. For long recordings prefer :meth:`snapshot_chunks`.
+        """
+        chunks = list(self.snapshot_chunks(data))
+        n = self.n_features(data.n_outputs, data.n_inputs)
+        if not chunks:
+            return np.zeros((0, n)), np.zeros((0, n)), np.zeros((0, data.n_inputs))
+        return (
+            np.concatenate([c.Z for c in chunks]),
+            np.concatenate([c.Z_next for c in chunks]),
+            np.concatenate([c.U for c in chunks]),
+        )
+
+    def lifted_states(self, data: Dataset) -> np.ndarray:
+        """Every complete lifted state of every episode, rows in time order, NaN rows dropped."""
+        parts = [self.lift_episode(y, u) for y, u in data.iter_arrays()]
+        Z = np.concatenate(parts) if parts else np.zeros((0, 0))
+        return Z[np.isfinite(Z).all(axis=1)]
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.to_config().items() if k != "type")
+        return f"{type(self).__name__}({args})"
+
+    def __eq__(self, other: object) -> bool:
+        return type(self) is type(other) and repr(self) == repr(other)
+
+    def __hash__(self) -> int:
+        return hash(repr(self))
+
+
+class Identity(Observable):
+    """``z = y``: the measured outputs themselves (the paper's 0 delays, monomial order 1)."""
+
+    offset = 0
+
+    def n_features(self, p: int, m: int) -> int:
+        return p
+
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.array(y, dtype=float)
+
+    def _input_window(self) -> int:
+        return 0
+
+    def to_config(self) -> dict[str, Any]:
+        return {"type": "Identity"}
+
+
+class Delays(Observable):
+    """Time-delay (Hankel) observables ``z_t = [y_t; ...; y_{t-d}; u_{t-1}; ...; u_{t-d_u}]``.
+
+    Parameters
+    ----------
+    n_delays : int
+        ``d >= 0`` past output samples stacked below the current one (paper: 10).
+    input_delays : int
+        ``d_u >= 0`` past inputs appended (Korda–Mezić); 0 in the paper.
+
+    Notes
+    -----
+    ``n = (d + 1) p + d_u m``. The delay blocks of ``z_{t+1}`` are copies of blocks of
+    ``z_t`` (and the newest input slot is ``u_t``), so only the first ``p`` rows of
+    ``[A B]`` are unknown; :meth:`shift_structure` tells :func:`fit_hdmd` so.
+    """
+
+    def __init__(self, n_delays: int, input_delays: int = 0) -> None:
+        self.n_delays = positive_int(n_delays, "n_delays", minimum=0)
+        self.input_delays = positive_int(input_delays, "input_delays", minimum=0)
+        self.offset = max(self.n_delays, self.input_delays)
+
+    def n_features(self, p: int, m: int) -> int:
+        return (self.n_delays + 1) * p + self.input_delays * m
+
+    def _input_window(self) -> int:
+        return self.input_delays
+
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        T, p = y.shape
+        off, d, du = self.offset, self.n_delays, self.input_delays
+        rows = T - off
+        parts = [y[off - k : T - k] for k in range(d + 1)]
+        parts += [u[off - k : T - k] for k in range(1, du + 1)]
+        if rows <= 0:
+            return np.zeros((0, self.n_features(p, u.shape[1])))
+        return np.concatenate(parts, axis=1) if len(parts) > 1 else np.array(parts[0], dtype=float)
+
+    def shift_structure(self, p: int, m: int) -> np.ndarray:
+        d, du = self.n_delays, self.input_delays
+        n = self.n_features(p, m)
+        s = np.full(n, -1, dtype=int)
+        # y_{t+1-k} (block k of z_{t+1}) is block k-1 of z_t, for k = 1..d
+        for k in range(1, d + 1):
+            s[k * p : (k + 1) * p] = np.arange((k - 1) * p, k * p)
+        base = (d + 1) * p
+        if du:
+            s[base : base + m] = n + np.arange(m)  # newest slot: u_t itself
+            for k in range(2, du + 1):  # u_{t+1-k} is slot k-1 of z_t
+                s[base + (k - 1) * m : base + k * m] = base + (k - 2) * m + np.arange(m)
+        return s
+
+    def to_config(self) -> dict[str, Any]:
+        return {"type": "Delays", "n_delays": self.n_delays, "input_delays": self.input_delays}
+
+
+class Monomials(Observable):
+    """Element-wise powers ``z = [y; y**2; ...; y**k]`` (the paper's monomial observables).
+
+    Parameters
+    ----------
+    order : int
+        Highest power ``k >= 1`` (paper: 1..11). ``n = k p``.
+    """
+
+    offset = 0
+
+    def __init__(self, order: int) -> None:
+        self.order = positive_int(order, "order", minimum=1)
+
+    def n_features(self, p: int, m: int) -> int:
+        return self.order * p
+
+    def _input_window(self) -> int:
+        return 0
+
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.concatenate([y**k for k in range(1, self.order + 1)], axis=1)
+
+    def to_config(self) -> dict[str, Any]:
+        return {"type": "Monomials", "order": self.order}
+
+
+class Polynomial(Observable):
+    """All monomials of the inputs with cross terms, of degree 1 to ``order`` (no constant).
+
+    Degree-1 terms come first, in input order, so ``C`` still selects ``y_t``. For ``q``
+    inputs there are ``binom(q + order, order) - 1`` features; they are built degree by degree
+    (each new column is one product of an existing column with one input), so memory is that
+    of the output only.
+    """
+
+    offset = 0
+
+    def __init__(self, order: int) -> None:
+        self.order = positive_int(order, "order", minimum=1)
+        self._plans: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+
+    def _plan(self, q: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        # For degree k, parent[j] indexes a degree-(k-1) column, var[j] the variable it is
+        # multiplied with (var >= the parent's last variable: each monomial once).
+        if q not in self._plans:
+            plans = []
+            last = np.arange(q)
+            for _ in range(2, self.order + 1):
+                parents, variables = [], []
+                for j, lv in enumerate(last):
+                    for v in range(lv, q):
+                        parents.append(j)
+                        variables.append(v)
+                plans.append((np.array(parents), np.array(variables)))
+                last = np.array(variables)
+            self._plans[q] = plans
+        return self._plans[q]
+
+    def n_features(self, p: int, m: int) -> int:
+        from math import comb
+
+        return comb(p + self.order, self.order) - 1
+
+    def _input_window(self) -> int:
+        return 0
+
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        cols = [np.asarray(y, dtype=float)]
+        prev = cols[0]
+        for parents, variables in self._plan(y.shape[1]):
+            prev = prev[:, parents] * y[:, variables]
+            cols.append(prev)
+        return np.concatenate(cols, axis=1)
+
+    def to_config(self) -> dict[str, Any]:
+        return {"type": "Polynomial", "order": self.order}
+
+
+class Chain(Observable):
+    """Observables applied in sequence: each stage lifts the features of the previous one.
+
+    ``Chain(Delays(1, input_delays=1), Polynomial(2))`` forms quadratic features of the
+    delay-embedded vector. Every stage after the first must keep its input features verbatim
+    (all built-in ones do) so that ``C`` still selects ``y_t``.
+    """
+
+    def __init__(self, *observables: Observable) -> None:
+        if not observables:
+            raise KoopmpcError("Chain needs at least one observable, got none")
+        for i, o in enumerate(observables):
+            if not isinstance(o, Observable):
+                raise KoopmpcError(f"observables[{i}] must be an Observable, got {type(o).__name__}")
+        self.stages: tuple[Observable, ...] = tuple(observables)
+        self.offset = sum(o.offset for o in observables)
+
+    def n_features(self, p: int, m: int) -> int:
+        n = p
+        for o in self.stages:
+            n = o.n_features(n, m)
+        return n
+
+    def _input_window(self) -> int:
+        # a stage's input delays reach back further by the offsets of the stages after it,
+        # which delay that stage's features again
+        need = 0
+        for i, o in enumerate(self.stages):
+            if o._input_window():
+                after = sum(s.offset for s in self.stages[i + 1 :])
+                need = max(need, after + o._input_window())
+        return need
+
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        z = y
+        for o in self.stages:
+            z = o._transform(z, u[u.shape[0] - z.shape[0] :])
+        return z
+
+    def output_indices(self, p: int, m: int) -> np.ndarray:
+        idx, n = np.arange(p), p
+        for o in self.stages:
+            idx = o.output_indices(n, m)[idx]
+            n = o.n_features(n, m)
+        return idx
+
+    def to_config(self) -> dict[str, Any]:
+        return {"type": "Chain", "stages": [o.to_config() for o in self.stages]}
+
+    def __repr__(self) -> str:
+        return "Chain(" + ", ".join(map(repr, self.stages)) + ")"
+
+
+class Projected(Observable):
+    """A linear map of another observable: ``z = projection @ base(y history)``.
+
+    Reduced Koopman models (:func:`koopmpc.spectral.reduce`) use it so that their ``lift``
+    maps measurement histories straight to reduced coordinates.
+
+    Parameters
+    ----------
+    base : Observable
+        The full lifting.
+    projection : array_like, shape (r, n)
+        Real matrix from the base's ``n`` features to ``r`` coordinates.
+    """
+
+    def __init__(self, base: Observable, projection: np.ndarray) -> None:
+        if not isinstance(base, Observable):
+            raise KoopmpcError(f"base must be an Observable, got {type(base).__name__}")
+        self.base = base
+        self.projection = as_array(projection, "projection", ndim=2)
+        self.offset = base.offset
+
+    def n_features(self, p: int, m: int) -> int:
+        n_base = self.base.n_features(p, m)
+        if self.projection.shape[1] != n_base:
+            raise KoopmpcError(
+                f"projection has {self.projection.shape[1]} columns but {self.base!r} makes {n_base} features"
+            )
+        return self.projection.shape[0]
+
+    def _input_window(self) -> int:
+        return self.base._input_window()
+
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self.base._transform(y, u) @ self.projection.T
+
+    def output_indices(self, p: int, m: int) -> np.ndarray:
+        raise KoopmpcError("a Projected observable does not contain y_t verbatim; use the model's C")
+
+    def to_config(self) -> dict[str, Any]:
+        return {"type": "Projected", "base": self.base.to_config(), "projection": self.projection}
+
+    def __repr__(self) -> str:
+        return f"Projected({self.base!r}, projection of shape {self.projection.shape})"
+
+
+_REGISTRY: dict[str, Any] = {
+    "Identity": lambda c: Identity(),
+    "Delays": lambda c: Delays(c["n_delays"], c.get("input_delays", 0)),
+    "Monomials": lambda c: Monomials(c["order"]),
+    "Polynomial": lambda c: Polynomial(c["order"]),
+    "Chain": lambda c: Chain(*[observable_from_config(s) for s in c["stages"]]),
+    "Projected": lambda c: Projected(observable_from_config(c["base"]), np.asarray(c["projection"])),
+}
+
+
+def observable_from_config(config: dict[str, Any]) -> Observable:
+    """Rebuild an observable from :meth:`Observable.to_config` output."""
+    if not isinstance(config, dict) or config.get("type") not in _REGISTRY:
+        raise KoopmpcError(f"config must describe one of {sorted(_REGISTRY)}, got {config!r:.200}")
+    try:
+        return _REGISTRY[config["type"]](config)
+    except KeyError as exc:
+        raise KoopmpcError(f"observable config {config!r:.200} lacks {exc}") from exc
+
+
+
+
+__all__ = [
+    "Chain",
+    "Delays",
+    "Identity",
+    "Monomials",
+    "Observable",
+    "Polynomial",
+    "Projected",
+    "SnapshotChunk",
+    "observable_from_config",
+]
+

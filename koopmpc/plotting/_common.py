@@ -1,0 +1,32 @@
+"""Shared matplotlib set-up: headless backend, consistent saving."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from koopmpc.errors import require
+
+
+def pyplot() -> Any:
+    """Return ``matplotlib.pyplot`` on the headless ``Agg`` backend.
+
+    Raises
+    ------
+    MissingExtraError
+        If matplotlib (the ``plot`` extra) is not installed.
+    """
+    matplotlib = require("matplotlib", "plot", "plotting")
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig: Any, path: str | Path, *, dpi: int = 130) -> Path:
+    """Save ``fig`` as PNG at ``path`` (parents created), close it and return the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    pyplot().close(fig)
+    return path

@@ -1,0 +1,34 @@
+"""Shared fixtures: exact linear systems whose Koopman models are known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+def stable_matrix(rng: np.random.Generator, n: int, radius: float = 0.9) -> np.ndarray:
+    """A random real matrix with spectral radius ``radius``."""
+    A = rng.normal(size=(n, n))
+    return A * (radius / np.max(np.abs(np.linalg.eigvals(A))))
+
+
+def simulate_lti(A, B, u, x0=None):
+    """States ``x (T, n)`` of ``x+ = A x + B u`` with ``x[0] = x0`` (zeros by default)."""
+    T = u.shape[0]
+    x = np.zeros((T, A.shape[0]))
+    if x0 is not None:
+        x[0] = x0
+    for t in range(T - 1):
+        x[t + 1] = A @ x[t] + B @ u[t]
+    return x
+
+
+@pytest.fixture
+def lti_system():
+    rng = np.random.default_rng(42)
+    n, m = 4, 2
+    A = stable_matrix(rng, n, 0.9)
+    B = rng.normal(size=(n, m))
+    u = rng.normal(size=(400, m))
+    x = simulate_lti(A, B, u, rng.normal(size=n))
+    return A, B, u, x
