@@ -27,7 +27,7 @@ import numpy as np
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.model import KoopmanModel
-from koopmpc.observables import DEFAULT_CHUNK_ROWS, Observable, SnapshotChunk
+from koopmpc.observables import DEFAULT_CHUNK_ROWS, Delays, Observable, SnapshotChunk
 
 
 @dataclass
@@ -92,16 +92,85 @@ class HDMDAccumulator:
         self.n_pairs += K
 
     def add_dataset(self, data: Dataset, *, chunk_rows: int = DEFAULT_CHUNK_ROWS, progress: Any = None) -> None:
-        """Lift ``data`` chunk by chunk and add its pairs."""
+        """Lift ``data`` chunk by chunk and add its pairs.
+
+        Episodes without NaN lifted by plain :class:`~koopmpc.observables.Delays` take the
+        Hankel fast path (:meth:`add_delay_episode`), which never forms the lifted matrices.
+        """
         if data.n_outputs != self.n_outputs or data.n_inputs != self.n_inputs:
             raise KoopmpcError(
                 f"data has {data.n_outputs} outputs and {data.n_inputs} inputs; this fit expects "
                 f"{self.n_outputs} and {self.n_inputs}"
             )
-        for chunk in self.observables.snapshot_chunks(data, chunk_rows=chunk_rows):
-            self.add(chunk)
-            if progress is not None:
-                progress.update(chunk.Z.shape[0] + chunk.n_dropped)
+        hankel = self.exploit_structure and type(self.observables) is Delays and not self.fit_output
+        for episode in data.episodes:
+            y, u = next(episode.iter_arrays())
+            if hankel and y.shape[0] > self.observables.offset + 1 and np.isfinite(y).all():
+                self.add_delay_episode(y, u)
+                if progress is not None:
+                    progress.update(y.shape[0])
+                continue
+            for chunk in self.observables.snapshot_chunks(episode, chunk_rows=chunk_rows):
+                self.add(chunk)
+                if progress is not None:
+                    progress.update(chunk.Z.shape[0] + chunk.n_dropped)
+
+    def add_delay_episode(self, y: np.ndarray, u: np.ndarray) -> None:
+        """Add one NaN-free episode lifted by ``Delays`` using the Hankel structure of the sums.
+
+        Every block of ``G`` and ``H`` is a lagged product ``S(a, i, b, j) = sum_t a_{t-i}
+        b_{t-j}^T`` of the signals ``a, b in {y, u}`` over the pairs ``t = t0 .. t1``. Shifting
+        both lags by one only moves the summation window by one sample, so all blocks with the
+        same lag difference follow from one full product plus a few rank-one edge terms:
+        ``O((d + 2) p^2 T)`` work instead of ``O((d + 1)^2 p^2 T)``, and no lifted matrix.
+        """
+        obs = self.observables
+        d, du, off = obs.n_delays, obs.input_delays, obs.offset
+        t0, t1 = off, y.shape[0] - 2  # pairs (t, t+1)
+        sig = {"y": y, "u": u}
+        # [z_t; u_t] = [y_t .. y_{t-d}, u_{t-1} .. u_{t-du}, u_t] as (signal, lag) blocks
+        blocks = [("y", i) for i in range(d + 1)] + [("u", i) for i in range(1, du + 1)] + [("u", 0)]
+        sizes = [sig[a].shape[1] for a, _ in blocks]
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        base: dict[tuple[str, int, str, int], np.ndarray] = {}
+
+        def window(a: str, lag: int, lo: int, hi: int) -> np.ndarray:
+            return sig[a][lo - lag : hi + 1 - lag]
+
+        def lagged(a: str, i: int, b: str, j: int) -> np.ndarray:
+            r = min(i, j)
+            if t0 - (i - r) < 0 or t0 - (j - r) < 0:
+                # the moved window would leave the episode: one direct product instead
+                return window(a, i, t0, t1).T @ window(b, j, t0, t1)
+            key, mirror = (a, i - r, b, j - r), (b, j - r, a, i - r)
+            if key not in base:
+                if mirror in base:
+                    base[key] = base[mirror].T
+                else:
+                    base[key] = window(a, i - r, t0, t1).T @ window(b, j - r, t0, t1)
+            out = base[key].copy()
+            # sum over t in [t0, t1] of a_{t-i} b_{t-j}^T = the base window moved by -r
+            if r > 0:
+                add_lo, add_hi, rem_lo, rem_hi = t0 - r, t0 - 1, t1 - r + 1, t1
+            elif r < 0:
+                add_lo, add_hi, rem_lo, rem_hi = t1 + 1, t1 - r, t0, t0 - r - 1
+            else:
+                return out
+            i0, j0 = i - r, j - r
+            out += window(a, i0, add_lo, add_hi).T @ window(b, j0, add_lo, add_hi)
+            out -= window(a, i0, rem_lo, rem_hi).T @ window(b, j0, rem_lo, rem_hi)
+            return out
+
+        for bi, (a, i) in enumerate(blocks):
+            for bj in range(bi, len(blocks)):
+                b, j = blocks[bj]
+                blk = lagged(a, i, b, j)
+                self.gram[starts[bi] : starts[bi + 1], starts[bj] : starts[bj + 1]] += blk
+                if bj != bi:
+                    self.gram[starts[bj] : starts[bj + 1], starts[bi] : starts[bi + 1]] += blk.T
+            # the unknown rows of [A B] predict y_{t+1}: signal y at lag -1
+            self.cross[starts[bi] : starts[bi + 1]] += lagged(a, i, "y", -1)
+        self.n_pairs += t1 - t0 + 1
 
     def merge(self, other: HDMDAccumulator) -> HDMDAccumulator:
         """Add another accumulator's sums into this one (for parallel / distributed fits)."""

@@ -121,3 +121,32 @@ def test_ridge_and_bad_arguments(lti_system):
     with pytest.raises(KoopmpcError, match="data"):
         fit_hdmd([np.zeros(3)], Identity())
     assert isinstance(ridged, KoopmanModel)
+
+
+@pytest.mark.parametrize("d, du", [(0, 0), (3, 0), (2, 4), (5, 5), (10, 1)])
+def test_hankel_fast_path_equals_lifted_sums(d, du):
+    """The lag-recursion sums of the Delays fast path equal the sums over lifted snapshots."""
+    rng = np.random.default_rng(d * 10 + du)
+    y, u = rng.normal(size=(120, 3)), rng.normal(size=(120, 2))
+    obs = Delays(d, input_delays=du)
+    fast = HDMDAccumulator(obs, 3, 2)
+    fast.add_dataset(Dataset(y, u, 0.1))
+    slow = HDMDAccumulator(obs, 3, 2)
+    for chunk in obs.snapshot_chunks(Dataset(y, u, 0.1)):
+        slow.add(chunk)
+    assert fast.n_pairs == slow.n_pairs
+    np.testing.assert_allclose(fast.gram, slow.gram, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(fast.cross, slow.cross, rtol=1e-12, atol=1e-10)
+
+
+def test_fast_path_and_nan_episodes_mix():
+    rng = np.random.default_rng(11)
+    clean = Dataset(rng.normal(size=(200, 2)), rng.normal(size=(200, 1)), 0.1)
+    y = rng.normal(size=(150, 2))
+    y[40, 0] = np.nan
+    lossy = Dataset(y, rng.normal(size=(150, 1)), 0.1)
+    with pytest.warns(NumericalWarning):
+        model = fit_hdmd(Dataset.concat([clean, lossy]), Delays(2))
+    Z, Zn, U = Delays(2).lift_dataset(Dataset.concat([clean, lossy]))
+    AB = Zn.T @ np.linalg.pinv(np.vstack([Z.T, U.T]))
+    np.testing.assert_allclose(np.hstack([model.A, model.B])[:2], AB[:2], atol=1e-9)
