@@ -113,6 +113,7 @@ class _Context:
         self.figures: dict[str, str] = {}
         self.data: dict[str, Dataset] = {}
         self.models: dict[str, Any] = {}
+        self.shared: dict[str, Any] = {}  # results one step hands to a later one (e.g. chosen poses)
 
     def figure(self, key: str, path: Path) -> str:
         rel = str(path.relative_to(self.out))
@@ -354,6 +355,7 @@ def run_reproduction(
         print(f"[koopmpc reproduce] {name} ...", flush=True)
         step(ctx)
         timings[name] = round(time.perf_counter() - ts, 2)
+        print(f"[koopmpc reproduce] {name} done in {timings[name]:.1f} s", flush=True)
     ctx.summary["runtime_s"] = time.perf_counter() - t0
     ctx.summary["step_runtime_s"] = timings
     ctx.summary["config"] = _jsonable(asdict(config))
