@@ -1,0 +1,17 @@
+"""State estimation for lifted models: the lifted Kalman filter and its noise covariances.
+
+:class:`LiftedKalmanFilter` estimates the lifted state ``z`` of ``z+ = A z + B u + w``,
+``y = C z + v`` from noisy marker data with lost readings (NaN), optionally with a constant
+output or input disturbance for offset-free control. :func:`estimate_process_noise` and
+:func:`estimate_measurement_noise` estimate ``Q`` and ``R`` from recordings.
+"""
+
+from koopmpc.estimation.kalman import LiftedKalmanFilter, fill_missing_history
+from koopmpc.estimation.noise import estimate_measurement_noise, estimate_process_noise
+
+__all__ = [
+    "LiftedKalmanFilter",
+    "estimate_measurement_noise",
+    "estimate_process_noise",
+    "fill_missing_history",
+]

@@ -1,0 +1,719 @@
+"""The lifted Kalman filter: estimate ``z`` of ``z+ = A z + B u + w``, ``y = C z + v`` from noisy markers.
+
+The model is the paper's lifted system (eq. liftedSystem) with two noise terms added: process
+noise ``w ~ N(0, Q)`` on the lifted state and measurement noise ``v ~ N(0, R)`` on the markers.
+Two modes share every public method:
+
+``"time_varying"``
+    The textbook filter (filterpy's :class:`~filterpy.kalman.KalmanFilter`): the covariance is
+    propagated every sample, so the gain adapts to the initial uncertainty and to lost markers.
+    Costs ``O(n^3)`` per sample (dense ``A P A'`` and the Joseph-form correction): measured
+    ~110 ms at ``n = 495`` on two shared cores, slower than the arm's 30 Hz; 0.15 ms at ``n = 35``.
+``"steady_state"``
+    A fixed gain from the filter's discrete algebraic Riccati equation, so one sample costs a
+    matrix-vector product with ``A`` and one with the ``(n, p)`` gain (measured 0.14 ms at
+    ``n = 495``, 0.02 ms at ``n = 35``; the Riccati solve at construction takes seconds at
+    495). Samples with lost markers use a one-off gain for that pattern of finite entries,
+    computed from the steady-state prior covariance and cached per pattern (see
+    :class:`LiftedKalmanFilter`).
+
+Offset-free estimation (``disturbance="output"`` or ``"input"``) augments the state with a
+constant disturbance driven by a small random walk; see :class:`LiftedKalmanFilter` for when
+each helps.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import OrderedDict
+from typing import Any, Literal
+
+import numpy as np
+import scipy.linalg as sla
+
+from koopmpc._validation import as_array, check_shape, weight_matrix
+from koopmpc.errors import KoopmpcError, NumericalWarning
+
+__all__ = ["LiftedKalmanFilter", "dare_residual", "fill_missing_history", "solve_dare"]
+
+DisturbanceModel = Literal["output", "input"]
+FilterMode = Literal["time_varying", "steady_state"]
+RiccatiMethod = Literal["doubling", "scipy"]
+
+#: Patterns of lost markers whose one-off gains the steady-state filter keeps (least recently
+#: used ones are dropped beyond this).
+MAX_CACHED_PATTERNS = 256
+
+#: Default random-walk variance of a disturbance per sample, relative to the measurement noise
+#: (see :class:`LiftedKalmanFilter`): the disturbance settles in roughly ``1/sqrt(ratio)`` samples.
+DEFAULT_DISTURBANCE_RATIO = 1e-2
+
+
+# ---------------------------------------------------------------------- Riccati equation
+def solve_dare(
+    a: np.ndarray,
+    b: np.ndarray,
+    q: np.ndarray,
+    r: np.ndarray,
+    *,
+    method: RiccatiMethod = "doubling",
+    tol: float = 1e-13,
+    max_iter: int = 100,
+) -> np.ndarray:
+    """Stabilising solution of ``X = a'Xa - a'Xb (r + b'Xb)^-1 b'Xa + q`` (scipy's convention).
+
+    Parameters
+    ----------
+    a : ndarray, shape (n, n)
+    b : ndarray, shape (n, k)
+    q : ndarray, shape (n, n)
+        Symmetric positive semi-definite.
+    r : ndarray, shape (k, k)
+        Symmetric positive definite.
+    method : {"doubling", "scipy"}
+        ``"doubling"``: the structure-preserving doubling algorithm (Chu, Fan, Lin & Wang 2004),
+        quadratically convergent, about 12 ``n^3`` flops per iteration and typically under
+        ten iterations; measured 5-17x faster than scipy's generalised-Schur method at
+        ``n`` = 495 (1.6-2.6 s against 13-44 s on two shared cores,
+        ``benchmarks/bench_estimation.py``), agreeing to ~1e-10 relative.
+        Its result is checked (finite, symmetric, small residual) and, if the check fails,
+        :func:`scipy.linalg.solve_discrete_are` is used instead with a :class:`NumericalWarning`.
+        ``"scipy"``: :func:`scipy.linalg.solve_discrete_are` directly.
+    tol : float
+        Relative change of ``X`` (1-norm) between iterations at which doubling stops.
+    max_iter : int
+        Iteration limit of doubling.
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        Symmetric ``X``.
+
+    Notes
+    -----
+    For the Kalman filter of ``z+ = A z + w``, ``y = C z + v`` the prior covariance is
+    ``solve_dare(A.T, C.T, Q, R)``.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    q = np.asarray(q, dtype=float)
+    r = np.asarray(r, dtype=float)
+    if method == "scipy":
+        return _symmetric(sla.solve_discrete_are(a, b, q, r))
+    if method != "doubling":
+        raise KoopmpcError(f"method must be 'doubling' or 'scipy', got {method!r}")
+    X, converged = _dare_doubling(a, b, q, r, tol=tol, max_iter=max_iter)
+    if converged:
+        res = dare_residual(a, b, q, r, X)
+        if res <= 1e-8:
+            return X
+        reason = f"its relative residual is {res:.2e}"
+    else:
+        reason = f"it did not converge in {max_iter} iterations"
+    warnings.warn(
+        f"doubling solution of the Riccati equation was rejected ({reason}); "
+        "falling back to scipy.linalg.solve_discrete_are",
+        NumericalWarning,
+        stacklevel=2,
+    )
+    return _symmetric(sla.solve_discrete_are(a, b, q, r))
+
+
+def _dare_doubling(
+    a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int
+) -> tuple[np.ndarray, bool]:
+    """Structure-preserving doubling: ``A_{k+1} = A_k W^-1 A_k``, ``G_{k+1} = G_k + A_k W^-1 G_k A_k'``,
+    ``H_{k+1} = H_k + A_k' H_k W^-1 A_k`` with ``W = I + G_k H_k``; ``H_k`` tends to ``X``."""
+    n = a.shape[0]
+    eye = np.eye(n)
+    A = a.copy()
+    G = _symmetric(b @ np.linalg.solve(r, b.T))
+    H = _symmetric(q.copy())
+    for _ in range(max_iter):
+        # one LU of W for both right-hand sides (numpy: scipy's lu_solve has ~10 ms overhead per call)
+        WAG = np.linalg.solve(eye + G @ H, np.hstack([A, G]))
+        WA, WG = WAG[:, :n], WAG[:, n:]
+        H_new = _symmetric(H + A.T @ (H @ WA))
+        G = _symmetric(G + A @ WG @ A.T)
+        A = A @ WA
+        if not np.isfinite(H_new).all():
+            return H_new, False
+        change = np.linalg.norm(H_new - H, 1)
+        H = H_new
+        if change <= tol * max(np.linalg.norm(H, 1), np.finfo(float).tiny):
+            return H, True
+    return H, False
+
+
+def dare_residual(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, X: np.ndarray) -> float:
+    """Relative residual ``||a'Xa - a'Xb (r + b'Xb)^-1 b'Xa + q - X||_F / max(1, ||X||_F)``."""
+    aXb = a.T @ X @ b
+    res = a.T @ X @ a - aXb @ np.linalg.solve(r + b.T @ X @ b, aXb.T) + q - X
+    return float(np.linalg.norm(res) / max(1.0, np.linalg.norm(X)))
+
+
+def _symmetric(M: np.ndarray) -> np.ndarray:
+    return 0.5 * (M + M.T)
+
+
+# ---------------------------------------------------------------------- history filling
+def fill_missing_history(y_history: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
+    """Replace NaN in a measurement history, channel by channel.
+
+    Each NaN takes the last finite value before it in its column; NaN before a column's first
+    finite value take that first value; a column without any finite value takes
+    ``fallback[j]``.
+
+    Parameters
+    ----------
+    y_history : ndarray, shape (h, p)
+        Rows oldest first.
+    fallback : ndarray, shape (p,), optional
+        Values for columns that are entirely NaN (required only if there are such columns).
+
+    Returns
+    -------
+    ndarray, shape (h, p)
+        A finite copy.
+    """
+    y = np.array(y_history, dtype=float)
+    finite = np.isfinite(y)
+    if finite.all():
+        return y
+    h = y.shape[0]
+    rows = np.where(finite, np.arange(h)[:, None], -1)
+    last = np.maximum.accumulate(rows, axis=0)  # row of the last finite value at or before t
+    first = np.argmax(finite, axis=0)  # row of the first finite value (0 if none)
+    last = np.where(last < 0, first[None, :], last)
+    cols = np.broadcast_to(np.arange(y.shape[1]), y.shape)
+    out = y[last, cols]
+    empty = ~finite.any(axis=0)
+    if empty.any():
+        if fallback is None:
+            raise KoopmpcError(
+                f"y_history columns {np.flatnonzero(empty).tolist()} have no finite value and no "
+                "fallback was given"
+            )
+        out[:, empty] = np.asarray(fallback, dtype=float)[empty]
+    return out
+
+
+# ---------------------------------------------------------------------- the filter
+class LiftedKalmanFilter:
+    """Kalman filter for the lifted model ``z+ = A z + B u + w``, ``y = C z + v`` (paper eq. liftedSystem).
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        Anything with ``A (n, n)``, ``B (n, m)``, ``C (p, n)``; :meth:`initialize_from_history`
+        also needs ``model.lift`` (a model with observables).
+    process_noise : float, array_like of shape (n,) or (n, n)
+        Covariance ``Q`` of ``w`` per sample, in lifted units squared (scalar: ``Q = q I``,
+        vector: diagonal). Positive semi-definite. :func:`estimate_process_noise` estimates it
+        from the model's one-step residuals.
+    measurement_noise : float, array_like of shape (p,) or (p, p)
+        Covariance ``R`` of ``v``, in output units squared (mm^2 for the arm). Positive definite.
+        :func:`estimate_measurement_noise` estimates it from data.
+    disturbance : {None, "output", "input"}
+        Offset-free estimation: augment the state with a constant disturbance ``d+ = d + w_d``:
+
+        ``"output"``: ``y = C z + d``, ``d`` of shape ``(p,)``. Gives offset-free tracking of
+        any constant mismatch between model and plant seen at the outputs (steady-state gain
+        error of the model, marker calibration offsets, slow drifts such as muscle creep, the
+        pose left by valve play): a controller that tracks ``y_ref - d``
+        (``MPC.step(z, y_ref, disturbance=d)``) removes it. Costs ``p`` extra states and needs
+        ``A - I`` nonsingular (detectability; an ``A`` with an eigenvalue near 1 makes ``d``
+        and that slow mode hard to tell apart and slows both).
+        ``"input"``: ``z+ = A z + B (u + d)``, ``d`` of shape ``(m,)``. Suits mismatch that
+        enters through the actuators (valve play, supply-pressure drift, creep scale the
+        effective pressure) with only ``m`` extra states and a smoother estimate, but removes
+        only the part of an output offset that the inputs can produce (``p = 45`` outputs,
+        ``m = 3`` inputs). Compensate by commanding ``u - d`` (what
+        :func:`koopmpc.loop.run_closed_loop` does).
+        ``None`` (default): no augmentation; right when the model's steady state is accurate or
+        the controller has integral action of its own.
+    mode : {"time_varying", "steady_state"}
+        See the module docstring. ``"steady_state"`` was ~800x cheaper per sample at ``n = 495``
+        and ~7x at ``n = 35``.
+    disturbance_noise : float, array_like, optional
+        Random-walk covariance ``Q_d`` of the disturbance per sample. Default
+        ``DEFAULT_DISTURBANCE_RATIO * diag(R)`` for ``"output"`` (the disturbance then settles
+        in roughly 10 samples); for ``"input"`` the same output-level variance mapped through
+        the model's steady-state gain ``G = C (I - A)^-1 B``:
+        ``Q_d[j, j] = ratio * mean(diag R) / (||G[:, j]||^2 / p)``.
+    riccati_method : {"doubling", "scipy"}
+        Solver of the filter's Riccati equation (:func:`solve_dare`).
+
+    Notes
+    -----
+    * **Missing markers.** NaN entries of ``y`` are lost readings. The correction uses only the
+      finite entries: the rows of ``C`` and the rows and columns of ``R`` of the lost entries are
+      dropped (the textbook treatment); a sample with every entry lost is a pure prediction.
+      In ``"steady_state"`` mode the gain for a pattern of finite entries ``s`` is
+      ``K_s = P C_s' (C_s P C_s' + R_ss)^-1`` with ``P`` the steady-state prior covariance. This
+      is the exact one-step correction from that prior, computed the first time a pattern
+      occurs (``O(n k^2 + k^3)`` for ``k`` finite entries, measured 0.6 ms at ``n = 495``)
+      and kept for the :data:`MAX_CACHED_PATTERNS` most recent patterns. The filter
+      does not propagate the larger uncertainty that follows lost samples, so it is
+      slightly overconfident right after a dropout; the time-varying mode is exact.
+    * **Covariances.** :attr:`P` is the covariance of the whole filter state ``[z; d]`` after the
+      last update. In ``"steady_state"`` mode it is the fixed steady-state value (for the last
+      pattern of finite entries) and ``P0`` of :meth:`reset` is ignored.
+    * The filter must be started with :meth:`reset` or :meth:`initialize_from_history`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from koopmpc import KoopmanModel
+    >>> model = KoopmanModel([[0.9]], [[1.0]], [[1.0]], dt=0.1)
+    >>> kf = LiftedKalmanFilter(model, process_noise=0.01, measurement_noise=0.1)
+    >>> kf.reset(np.zeros(1), P0=1.0)
+    >>> z = kf.update(np.array([1.0]), u=np.array([0.0]))
+    >>> z.shape, float(np.round(z[0], 3))
+    ((1,), 0.891)
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        process_noise: Any,
+        measurement_noise: Any,
+        *,
+        disturbance: DisturbanceModel | None = None,
+        mode: FilterMode = "time_varying",
+        disturbance_noise: Any = None,
+        riccati_method: RiccatiMethod = "doubling",
+    ) -> None:
+        A, B, C = _model_matrices(model)
+        n, m, p = A.shape[0], B.shape[1], C.shape[0]
+        if disturbance not in (None, "output", "input"):
+            raise KoopmpcError(f"disturbance must be None, 'output' or 'input', got {disturbance!r}")
+        if mode not in ("time_varying", "steady_state"):
+            raise KoopmpcError(f"mode must be 'time_varying' or 'steady_state', got {mode!r}")
+        if riccati_method not in ("doubling", "scipy"):
+            raise KoopmpcError(f"riccati_method must be 'doubling' or 'scipy', got {riccati_method!r}")
+        self.model = model
+        self._n, self._m, self._p = n, m, p
+        self._mode: FilterMode = mode
+        self._disturbance: DisturbanceModel | None = disturbance
+        self._riccati_method: RiccatiMethod = riccati_method
+        self._A, self._B, self._C = A, B, C
+        Q = weight_matrix(process_noise, n, "process_noise")
+        R = weight_matrix(measurement_noise, p, "measurement_noise", definite=True)
+        self._R = R
+
+        # Augmented system x = [z; d]: x+ = F x + G u + w_x, y = H x + v.
+        n_d = {None: 0, "output": p, "input": m}[disturbance]
+        self._n_d = n_d
+        na = n + n_d
+        F = np.zeros((na, na))
+        F[:n, :n] = A
+        F[n:, n:] = np.eye(n_d)
+        G = np.zeros((na, m))
+        G[:n] = B
+        H = np.zeros((p, na))
+        H[:, :n] = C
+        Qa = np.zeros((na, na))
+        Qa[:n, :n] = Q
+        if disturbance == "output":
+            H[:, n:] = np.eye(p)  # y = C z + d
+        elif disturbance == "input":
+            F[:n, n:] = B  # z+ = A z + B (u + d)
+        if n_d:
+            if disturbance_noise is None:
+                Qd = self._default_disturbance_noise()
+            else:
+                Qd = weight_matrix(disturbance_noise, n_d, "disturbance_noise", definite=True)
+            Qa[n:, n:] = Qd
+        elif disturbance_noise is not None:
+            raise KoopmpcError("disturbance_noise was given but disturbance is None; set disturbance=")
+        self._F, self._G, self._H, self._Q = F, G, H, Qa
+
+        self._x: np.ndarray | None = None  # filter state in "steady_state" mode
+        self._started = False
+        self._diverged = False
+        self._innovation = np.full(p, np.nan)
+        self._P_prior_ss: np.ndarray | None = None  # steady-state prior covariance, lazily
+        self._gains: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._last_pattern: np.ndarray | None = None  # finite entries of the last corrected y
+        self._kf: Any = None
+        if mode == "time_varying":
+            from filterpy.kalman import KalmanFilter  # slow import (scipy.stats): only when used
+
+            kf = KalmanFilter(dim_x=na, dim_z=p, dim_u=m)
+            kf.F, kf.B, kf.H, kf.Q, kf.R = F, G, H, Qa, R
+            self._kf = kf
+        else:
+            self._steady_state_prior()
+
+    # ------------------------------------------------------------------ construction helpers
+    @classmethod
+    def from_data(
+        cls,
+        model: Any,
+        data: Any,
+        *,
+        disturbance: DisturbanceModel | None = None,
+        mode: FilterMode = "time_varying",
+        disturbance_noise: Any = None,
+        riccati_method: RiccatiMethod = "doubling",
+    ) -> LiftedKalmanFilter:
+        """A filter whose noise covariances are estimated from ``data`` (a :class:`~koopmpc.Dataset`).
+
+        ``Q`` comes from :func:`estimate_process_noise` (the model's one-step lifted residuals) and
+        ``R`` from :func:`estimate_measurement_noise` (high-frequency content of each marker
+        channel). Other arguments as in the constructor.
+        """
+        from koopmpc.estimation.noise import estimate_measurement_noise, estimate_process_noise
+
+        return cls(
+            model,
+            estimate_process_noise(model, data),
+            estimate_measurement_noise(data),
+            disturbance=disturbance,
+            mode=mode,
+            disturbance_noise=disturbance_noise,
+            riccati_method=riccati_method,
+        )
+
+    def _default_disturbance_noise(self) -> np.ndarray:
+        r = np.diag(self._R)
+        if self._disturbance == "output":
+            return np.diag(DEFAULT_DISTURBANCE_RATIO * r)
+        gain = _steady_state_gain(self._A, self._B, self._C)
+        col = np.sum(gain**2, axis=0) / self._p
+        if not np.all(np.isfinite(col)) or np.any(col <= 0):
+            raise KoopmpcError(
+                "disturbance_noise must be given for disturbance='input': the model's steady-state "
+                "gain C (I - A)^-1 B has zero or non-finite columns"
+            )
+        return np.diag(DEFAULT_DISTURBANCE_RATIO * r.mean() / col)
+
+    def _steady_state_prior(self) -> np.ndarray:
+        """Prior covariance ``P`` of the converged filter (dual DARE), with ``P C'`` and ``C P C' + R``."""
+        if self._P_prior_ss is None:
+            P = solve_dare(self._F.T, self._H.T, self._Q, self._R, method=self._riccati_method)
+            self._P_prior_ss = P
+            self._PHt = P @ self._H.T
+            self._S = _symmetric(self._H @ self._PHt + self._R)
+            self._gain_full = np.linalg.solve(self._S, self._PHt.T).T
+        return self._P_prior_ss
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def mode(self) -> FilterMode:
+        """``"time_varying"`` or ``"steady_state"``."""
+        return self._mode
+
+    @property
+    def disturbance_model(self) -> DisturbanceModel | None:
+        """``"output"``, ``"input"`` or None: which disturbance the state is augmented with."""
+        return self._disturbance
+
+    @property
+    def n_lift(self) -> int:
+        """Lifted dimension ``n``."""
+        return self._n
+
+    @property
+    def n_state(self) -> int:
+        """Filter state dimension ``n + n_d`` (lifted state plus disturbance)."""
+        return self._n + self._n_d
+
+    @property
+    def history_length(self) -> int:
+        """Rows of ``y`` history that :meth:`initialize_from_history` needs (1 without observables)."""
+        obs = getattr(self.model, "observables", None)
+        return obs.history_length if obs is not None else 1
+
+    @property
+    def input_history_length(self) -> int:
+        """Rows of past inputs that :meth:`initialize_from_history` needs."""
+        obs = getattr(self.model, "observables", None)
+        return obs.input_history_length if obs is not None else 0
+
+    @property
+    def initialized(self) -> bool:
+        """Whether :meth:`reset` or :meth:`initialize_from_history` has been called."""
+        return self._started
+
+    @property
+    def z(self) -> np.ndarray:
+        """Current estimate of the lifted state, shape ``(n,)``."""
+        return self._state()[: self._n].copy()
+
+    @property
+    def disturbance(self) -> np.ndarray | None:
+        """Current disturbance estimate: shape ``(p,)`` (output), ``(m,)`` (input), or None."""
+        if not self._n_d:
+            return None
+        return self._state()[self._n :].copy()
+
+    @property
+    def state(self) -> np.ndarray:
+        """The whole filter state ``[z; d]``, shape ``(n + n_d,)``."""
+        return self._state().copy()
+
+    @property
+    def P(self) -> np.ndarray:
+        """Covariance of ``[z; d]`` after the last update, shape ``(n + n_d, n + n_d)``."""
+        if self._kf is not None:
+            self._state()
+            return self._kf.P.copy()
+        P = self._P_prior_ss
+        s = self._last_pattern
+        if s is None:  # no correction since the reset or the last sample was lost entirely
+            return P.copy()
+        K = self._gain(s)
+        return _symmetric(P - K @ self._PHt[:, s].T)
+
+    @property
+    def steady_state_covariance(self) -> np.ndarray:
+        """Prior covariance of the converged filter (the DARE solution), shape ``(n + n_d, n + n_d)``.
+
+        Computed on first use in ``"time_varying"`` mode (one Riccati solve).
+        """
+        return self._steady_state_prior().copy()
+
+    @property
+    def steady_state_gain(self) -> np.ndarray:
+        """Gain ``K = P C' (C P C' + R)^-1`` of the converged filter, shape ``(n + n_d, p)``."""
+        self._steady_state_prior()
+        return self._gain_full.copy()
+
+    @property
+    def innovation(self) -> np.ndarray:
+        """Innovation ``y - C z_prior (- d)`` of the last update, shape ``(p,)``; NaN where lost."""
+        return self._innovation.copy()
+
+    @property
+    def n_cached_patterns(self) -> int:
+        """Number of one-off gains for lost-marker patterns held (``"steady_state"`` mode)."""
+        return len(self._gains)
+
+    def clear_gain_cache(self) -> None:
+        """Forget the one-off gains of lost-marker patterns (``"steady_state"`` mode)."""
+        self._gains.clear()
+
+    # ------------------------------------------------------------------ life cycle
+    def reset(self, z0: Any, P0: Any = None, d0: Any = None) -> None:
+        """Restart the filter from ``z0``.
+
+        Parameters
+        ----------
+        z0 : array_like, shape (n,)
+            Initial lifted state estimate.
+        P0 : float, array_like of shape (n + n_d,) or (n + n_d, n + n_d), optional
+            Initial covariance of ``[z; d]``. Default: the steady-state prior covariance (the
+            converged filter's uncertainty; one Riccati solve on first use). Ignored in
+            ``"steady_state"`` mode.
+        d0 : array_like, shape (n_d,), optional
+            Initial disturbance estimate; zero by default. Only with ``disturbance`` set.
+        """
+        z0 = as_array(z0, "z0", ndim=1)
+        check_shape(z0, (self._n,), "z0")
+        if d0 is None:
+            d0 = np.zeros(self._n_d)
+        else:
+            if not self._n_d:
+                raise KoopmpcError("d0 was given but the filter has no disturbance; set disturbance=")
+            d0 = as_array(d0, "d0", ndim=1)
+            check_shape(d0, (self._n_d,), "d0")
+        x = np.concatenate([z0, d0])
+        self._innovation = np.full(self._p, np.nan)
+        self._last_pattern = None
+        self._diverged = False
+        if self._kf is None:
+            self._x = x
+        else:
+            P = self._steady_state_prior().copy() if P0 is None else weight_matrix(P0, self.n_state, "P0")
+            self._kf.x = x[:, None]
+            self._kf.P = P
+        self._started = True
+
+    def initialize_from_history(
+        self,
+        y_history: Any,
+        u_history: Any = None,
+        *,
+        P0: Any = None,
+        d0: Any = None,
+        warn: bool = True,
+    ) -> np.ndarray:
+        """Reset from the lift of a measured history (``model.lift``) and return ``z``.
+
+        Parameters
+        ----------
+        y_history : array_like, shape (h, p)
+            Measurements, oldest first, the last row the current sample; at least
+            :attr:`history_length` rows. NaN (lost markers) are filled per channel by
+            :func:`fill_missing_history`: the last finite value before it (or the first
+            finite value after, for leading NaN); a channel without any finite value takes
+            the model's steady-state output ``C (I - A)^-1 B u`` for the last input of
+            ``u_history`` (zero input without one), with a :class:`NumericalWarning` unless
+            ``warn`` is False.
+        u_history : array_like, shape (k, m), optional
+            Model inputs before the current sample, oldest first (needed with input delays).
+        P0, d0 : optional
+            As in :meth:`reset`.
+        warn : bool
+            Warn when a channel had to take the steady-state output (callers that know the
+            plant starts at rest, such as :func:`koopmpc.loop.run_closed_loop`, pass False).
+
+        Returns
+        -------
+        ndarray, shape (n,)
+        """
+        y = as_array(y_history, "y_history", ndim=(1, 2), allow_nan=True)
+        if y.ndim == 1:
+            y = y[None, :]
+        check_shape(y, (None, self._p), "y_history")
+        u = None
+        if u_history is not None:
+            u = as_array(u_history, "u_history", ndim=(1, 2))
+            if u.ndim == 1:
+                u = u[None, :]
+            check_shape(u, (None, self._m), "u_history")
+        empty = ~np.isfinite(y).any(axis=0)
+        fallback = None
+        if empty.any():
+            u_last = u[-1] if u is not None and u.shape[0] else np.zeros(self._m)
+            fallback = self._C @ _steady_state(self._A, self._B, u_last)
+            if warn:
+                warnings.warn(
+                    f"y_history channels {np.flatnonzero(empty).tolist()} have no finite value; "
+                    "using the model's steady-state output for them",
+                    NumericalWarning,
+                    stacklevel=2,
+                )
+        y = fill_missing_history(y, fallback)
+        if not callable(getattr(self.model, "lift", None)):
+            raise KoopmpcError(
+                f"model must have a lift method (a KoopmanModel with observables), got {type(self.model).__name__}"
+            )
+        z0 = self.model.lift(y, u)
+        self.reset(z0, P0=P0, d0=d0)
+        return self.z
+
+    def update(self, y: Any, u: Any = None) -> np.ndarray:
+        """Predict with the input held since the last update, then correct with ``y``.
+
+        Parameters
+        ----------
+        y : array_like, shape (p,)
+            The new measurement; NaN entries are lost readings and are skipped (all NaN: pure
+            prediction).
+        u : array_like, shape (m,), optional
+            The model input applied from the previous sample to this one. None skips the
+            prediction (correct the current estimate with ``y`` only, e.g. for the first
+            sample after :meth:`reset`).
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            The updated lifted state estimate :attr:`z`.
+        """
+        self._state()
+        y = as_array(y, "y", ndim=1, allow_nan=True)
+        check_shape(y, (self._p,), "y")
+        if u is not None:
+            u = as_array(u, "u", ndim=(0, 1)).reshape(-1)
+            check_shape(u, (self._m,), "u")
+            self._predict(u)
+        finite = np.isfinite(y)
+        self._innovation = np.full(self._p, np.nan)
+        if finite.any():
+            self._correct(y, finite)
+        elif self._kf is None:
+            self._last_pattern = None
+        z = self.z
+        if not self._diverged and not np.isfinite(self._state()).all():
+            self._diverged = True  # warn once per reset
+            warnings.warn(
+                "the filter state is no longer finite: the estimate diverged (an unstable mode of A "
+                "that the available measurements do not observe, or inconsistent data); reset the filter",
+                NumericalWarning,
+                stacklevel=2,
+            )
+        return z
+
+    # ------------------------------------------------------------------ internals
+    def _state(self) -> np.ndarray:
+        if not self._started:
+            raise KoopmpcError("the filter has no state yet: call reset() or initialize_from_history()")
+        return self._kf.x[:, 0] if self._kf is not None else self._x
+
+    def _predict(self, u: np.ndarray) -> None:
+        if self._kf is not None:
+            self._kf.predict(u=u[:, None])  # x = F x + G u, P = F P F' + Q
+            return
+        self._x = self._F @ self._x + self._G @ u
+
+    def _correct(self, y: np.ndarray, finite: np.ndarray) -> None:
+        full = bool(finite.all())
+        if self._kf is not None:
+            kf = self._kf
+            if full:
+                kf.update(y[:, None])
+            else:  # drop the rows of C (and rows/columns of R) of the lost entries
+                kf.update(y[finite][:, None], R=self._R[np.ix_(finite, finite)], H=self._H[finite])
+            kf.P = _symmetric(kf.P)
+            self._innovation[finite] = kf.y[:, 0]
+            return
+        innovation = y[finite] - self._H[finite] @ self._x
+        self._x = self._x + self._gain(finite) @ innovation
+        self._innovation[finite] = innovation
+        self._last_pattern = finite
+
+    def _gain(self, finite: np.ndarray) -> np.ndarray:
+        """Steady-state gain for the finite entries ``finite`` (cached per pattern)."""
+        if finite.all():
+            return self._gain_full
+        key = np.packbits(finite).tobytes()
+        gain = self._gains.get(key)
+        if gain is None:
+            S = self._S[np.ix_(finite, finite)]
+            gain = np.linalg.solve(S, self._PHt[:, finite].T).T  # small (k, k): less overhead than scipy
+            self._gains[key] = gain
+            if len(self._gains) > MAX_CACHED_PATTERNS:
+                self._gains.popitem(last=False)
+        else:
+            self._gains.move_to_end(key)
+        return gain
+
+    def __repr__(self) -> str:
+        dist = f", disturbance={self._disturbance!r}" if self._disturbance else ""
+        return (
+            f"LiftedKalmanFilter(n_lift={self._n}, n_outputs={self._p}, n_inputs={self._m}, "
+            f"mode={self._mode!r}{dist})"
+        )
+
+
+# ---------------------------------------------------------------------- helpers
+def _model_matrices(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    try:
+        A, B, C = model.A, model.B, model.C
+    except AttributeError as exc:
+        raise KoopmpcError(
+            f"model must have A, B and C matrices (a KoopmanModel), got {type(model).__name__}"
+        ) from exc
+    A = as_array(A, "model.A", ndim=2)
+    n = A.shape[0]
+    check_shape(A, (n, n), "model.A")
+    B = as_array(B, "model.B", ndim=2)
+    check_shape(B, (n, None), "model.B")
+    C = as_array(C, "model.C", ndim=2)
+    check_shape(C, (None, n), "model.C")
+    return A, B, C
+
+
+def _steady_state(A: np.ndarray, B: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Lifted steady state ``(I - A)^-1 B u`` (least squares if ``I - A`` is singular)."""
+    z, *_ = np.linalg.lstsq(np.eye(A.shape[0]) - A, B @ u, rcond=None)
+    return z
+
+
+def _steady_state_gain(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Output steady-state gain ``C (I - A)^-1 B``, shape ``(p, m)``."""
+    X, *_ = np.linalg.lstsq(np.eye(A.shape[0]) - A, B, rcond=None)
+    return C @ X

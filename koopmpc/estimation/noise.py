@@ -1,0 +1,139 @@
+"""Noise covariances for :class:`~koopmpc.estimation.LiftedKalmanFilter`, estimated from data.
+
+* :func:`estimate_process_noise`: ``Q`` from the model's one-step lifted residuals
+  ``z_{t+1} - A z_t - B u_t`` (what the lifted model, paper eq. liftedSystem, fails to predict).
+* :func:`estimate_measurement_noise`: ``R`` (diagonal) from the high-frequency content of each
+  output channel: the ``k``-th differences of white noise of variance ``s^2`` have variance
+  ``binom(2k, k) s^2`` (6 s^2 for second differences), while a motion that is smooth at the
+  sample rate contributes little to them (its ``k``-th difference shrinks like ``(omega dt)^k``).
+"""
+
+from __future__ import annotations
+
+from math import comb
+from typing import Any
+
+import numpy as np
+
+from koopmpc._validation import positive_float, positive_int
+from koopmpc.data import Dataset
+from koopmpc.errors import KoopmpcError
+
+__all__ = ["estimate_measurement_noise", "estimate_process_noise"]
+
+#: Ratio of a normal distribution's standard deviation to its median absolute deviation.
+_MAD_TO_STD = 1.482602218505602
+
+
+def estimate_process_noise(model: Any, data: Dataset, *, center: bool = False) -> np.ndarray:
+    """Process-noise covariance ``Q`` from the one-step residuals of the lifted model.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        A model with observables (``model.observables`` lifts ``data``).
+    data : Dataset
+        Recordings with the model's outputs and inputs. Use data the model was not fitted on
+        for an honest estimate (in-sample residuals are slightly too small).
+    center : bool
+        Subtract the residuals' mean (a covariance) instead of using their second moment
+        (default: a mean residual is a model error the filter should also cover).
+
+    Returns
+    -------
+    ndarray, shape (n, n)
+        ``Q = E'E / K`` with ``E = Z_next - Z A' - U B'`` over the ``K`` snapshot pairs
+        (pairs touched by lost markers are dropped; pairs never straddle episodes). Rows of
+        delay-shift coordinates are zero, as the shift is exact. Computed chunk by chunk, so
+        memory is ``O(n^2)`` whatever the length of ``data``.
+
+    Notes
+    -----
+    With noisy markers the lifted state itself holds measurement noise, so these residuals
+    include (a transformed copy of) it; a filter given this ``Q`` and a separate ``R`` counts
+    that noise partly twice and trusts the model a little less than it could.
+    """
+    obs = getattr(model, "observables", None)
+    if obs is None:
+        raise KoopmpcError("model must have observables (to lift data) to estimate the process noise")
+    if not isinstance(data, Dataset):
+        raise KoopmpcError(f"data must be a koopmpc.Dataset, got {type(data).__name__}")
+    A, B = np.asarray(model.A), np.asarray(model.B)
+    n, m = B.shape
+    if data.n_inputs != m:
+        raise KoopmpcError(f"data must have {m} inputs (the model's), got {data.n_inputs}")
+    second = np.zeros((n, n))
+    total = np.zeros(n)
+    count = 0
+    for chunk in obs.snapshot_chunks(data):
+        E = chunk.Z_next - chunk.Z @ A.T - chunk.U @ B.T
+        second += E.T @ E
+        total += E.sum(axis=0)
+        count += E.shape[0]
+    if count == 0:
+        raise KoopmpcError("data holds no complete snapshot pair (too short or every pair touched by NaN)")
+    Q = second / count
+    if center:
+        mean = total / count
+        Q -= np.outer(mean, mean)
+    return 0.5 * (Q + Q.T)
+
+
+def estimate_measurement_noise(
+    data: Dataset,
+    *,
+    order: int = 6,
+    robust: bool = True,
+    floor: float = 1e-8,
+) -> np.ndarray:
+    """Per-channel measurement-noise variance from ``order``-th differences of the outputs.
+
+    Parameters
+    ----------
+    data : Dataset
+        Recordings; NaN (lost markers) are skipped channel by channel, and differences never
+        straddle two episodes.
+    order : int
+        Difference order ``k`` >= 1. Higher orders suppress smooth motion more (by
+        ``(omega dt)^k``); a lost reading spoils ``k + 1`` differences. Default 6: on the
+        simulated arm with 0.1 mm marker noise and random-step inputs, order 2 overestimated the
+        noise's standard deviation by up to 4.5x on the markers that ring most (the 2 Hz ringing
+        leaks into second differences), order 4 by up to 17%, order 6 by up to 8%.
+    robust : bool
+        Use the median absolute deviation of the differences (default), which ignores the
+        minority of samples with fast motion (steps, ringing); else their plain variance.
+    floor : float
+        Lower bound of each variance, in output units squared (keeps ``R`` positive definite
+        for noise-free simulations).
+
+    Returns
+    -------
+    ndarray, shape (p,)
+        Variances (mm^2 for the arm), ``var(diff^k y) / binom(2k, k)``, for use as a diagonal
+        ``measurement_noise``.
+
+    Notes
+    -----
+    The estimate is too large when the outputs move fast compared with the sample rate most
+    of the time (the differences then hold motion as well as noise); data with quiet
+    stretches (random steps that settle, the arm at rest) give the best estimates.
+    """
+    if not isinstance(data, Dataset):
+        raise KoopmpcError(f"data must be a koopmpc.Dataset, got {type(data).__name__}")
+    k = positive_int(order, "order")
+    floor = positive_float(floor, "floor")
+    parts = [np.diff(y, n=k, axis=0) for y, _ in data.iter_arrays() if y.shape[0] > k]
+    if not parts:
+        raise KoopmpcError(f"data must have an episode longer than order = {k} samples")
+    D = np.concatenate(parts)
+    p = D.shape[1]
+    var = np.empty(p)
+    for j in range(p):
+        d = D[np.isfinite(D[:, j]), j]
+        if d.size < 2:
+            raise KoopmpcError(f"output channel {j} has fewer than 2 finite {k}-th differences")
+        if robust:
+            var[j] = (_MAD_TO_STD * np.median(np.abs(d - np.median(d)))) ** 2
+        else:
+            var[j] = np.var(d)
+    return np.maximum(var / comb(2 * k, k), floor)
