@@ -131,7 +131,7 @@ def run(quick: bool = False) -> list[dict]:
     import scipy.linalg
 
     from koopmpc import KoopmanModel
-    from koopmpc.estimation.kalman import dare_residual, solve_dare
+    from koopmpc.riccati import dare_residual, solve_dare
 
     results: list[dict] = []
     R = 0.01  # mm^2: 0.1 mm marker noise
@@ -158,7 +158,7 @@ def run(quick: bool = False) -> list[dict]:
         # Riccati: prior covariance of the filter = DARE of the dual system (A', C')
         Rm = R * np.eye(p)
         t0 = time.perf_counter()
-        X_dbl = solve_dare(A.T, C.T, Q, Rm)
+        X_dbl, _ = solve_dare(A.T, C.T, Q, Rm, method="doubling")
         t_dbl = time.perf_counter() - t0
         riccati = [{"benchmark": "estimation", "case": "riccati doubling", "system": label, "n": n, "p": p,
                     "median_us": t_dbl * 1e6, "p95_us": t_dbl * 1e6, "reps": 1, "ratio": 1.0,

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
-
 import numpy as np
 import pytest
 import scipy.linalg
@@ -19,7 +17,7 @@ from koopmpc.estimation import (
     estimate_process_noise,
     fill_missing_history,
 )
-from koopmpc.estimation.kalman import dare_residual, solve_dare
+from koopmpc.riccati import dare_residual, solve_dare
 
 
 # ---------------------------------------------------------------------- the reference
@@ -217,9 +215,8 @@ def test_doubling_riccati_matches_scipy(seed, n, k, radius):
     q = L @ L.T / n + 1e-3 * np.eye(n)
     r = np.diag(rng.uniform(0.1, 2.0, k))
     X_ref = scipy.linalg.solve_discrete_are(a, b, q, r)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", NumericalWarning)  # no fallback was needed
-        X = solve_dare(a, b, q, r)
+    X, info = solve_dare(a, b, q, r)
+    assert info["method"] == "doubling" and not info["fallback"]
     np.testing.assert_allclose(X, X_ref, rtol=1e-7, atol=1e-9 * np.abs(X_ref).max())
     assert dare_residual(a, b, q, r, X) < 1e-9
 
@@ -237,7 +234,7 @@ def test_doubling_riccati_with_delay_structure():
     Q = np.zeros((n, n))
     Q[:p, :p] = 0.1 * np.eye(p)
     R = 0.01 * np.eye(p)
-    P = solve_dare(A.T, C.T, Q, R)
+    P, _ = solve_dare(A.T, C.T, Q, R)
     np.testing.assert_allclose(P, scipy.linalg.solve_discrete_are(A.T, C.T, Q, R), rtol=1e-7, atol=1e-10)
 
 

@@ -29,12 +29,12 @@ from collections import OrderedDict
 from typing import Any, Literal
 
 import numpy as np
-import scipy.linalg as sla
 
 from koopmpc._validation import as_array, check_shape, weight_matrix
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.riccati import solve_dare
 
-__all__ = ["LiftedKalmanFilter", "dare_residual", "fill_missing_history", "solve_dare"]
+__all__ = ["LiftedKalmanFilter", "fill_missing_history"]
 
 DisturbanceModel = Literal["output", "input"]
 FilterMode = Literal["time_varying", "steady_state"]
@@ -47,109 +47,6 @@ MAX_CACHED_PATTERNS = 256
 #: Default random-walk variance of a disturbance per sample, relative to the measurement noise
 #: (see :class:`LiftedKalmanFilter`): the disturbance settles in roughly ``1/sqrt(ratio)`` samples.
 DEFAULT_DISTURBANCE_RATIO = 1e-2
-
-
-# ---------------------------------------------------------------------- Riccati equation
-def solve_dare(
-    a: np.ndarray,
-    b: np.ndarray,
-    q: np.ndarray,
-    r: np.ndarray,
-    *,
-    method: RiccatiMethod = "doubling",
-    tol: float = 1e-13,
-    max_iter: int = 100,
-) -> np.ndarray:
-    """Stabilising solution of ``X = a'Xa - a'Xb (r + b'Xb)^-1 b'Xa + q`` (scipy's convention).
-
-    Parameters
-    ----------
-    a : ndarray, shape (n, n)
-    b : ndarray, shape (n, k)
-    q : ndarray, shape (n, n)
-        Symmetric positive semi-definite.
-    r : ndarray, shape (k, k)
-        Symmetric positive definite.
-    method : {"doubling", "scipy"}
-        ``"doubling"``: the structure-preserving doubling algorithm (Chu, Fan, Lin & Wang 2004),
-        quadratically convergent, about 12 ``n^3`` flops per iteration and typically under
-        ten iterations; measured 5-17x faster than scipy's generalised-Schur method at
-        ``n`` = 495 (1.6-2.6 s against 13-44 s on two shared cores,
-        ``benchmarks/bench_estimation.py``), agreeing to ~1e-10 relative.
-        Its result is checked (finite, symmetric, small residual) and, if the check fails,
-        :func:`scipy.linalg.solve_discrete_are` is used instead with a :class:`NumericalWarning`.
-        ``"scipy"``: :func:`scipy.linalg.solve_discrete_are` directly.
-    tol : float
-        Relative change of ``X`` (1-norm) between iterations at which doubling stops.
-    max_iter : int
-        Iteration limit of doubling.
-
-    Returns
-    -------
-    ndarray, shape (n, n)
-        Symmetric ``X``.
-
-    Notes
-    -----
-    For the Kalman filter of ``z+ = A z + w``, ``y = C z + v`` the prior covariance is
-    ``solve_dare(A.T, C.T, Q, R)``.
-    """
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    q = np.asarray(q, dtype=float)
-    r = np.asarray(r, dtype=float)
-    if method == "scipy":
-        return _symmetric(sla.solve_discrete_are(a, b, q, r))
-    if method != "doubling":
-        raise KoopmpcError(f"method must be 'doubling' or 'scipy', got {method!r}")
-    X, converged = _dare_doubling(a, b, q, r, tol=tol, max_iter=max_iter)
-    if converged:
-        res = dare_residual(a, b, q, r, X)
-        if res <= 1e-8:
-            return X
-        reason = f"its relative residual is {res:.2e}"
-    else:
-        reason = f"it did not converge in {max_iter} iterations"
-    warnings.warn(
-        f"doubling solution of the Riccati equation was rejected ({reason}); "
-        "falling back to scipy.linalg.solve_discrete_are",
-        NumericalWarning,
-        stacklevel=2,
-    )
-    return _symmetric(sla.solve_discrete_are(a, b, q, r))
-
-
-def _dare_doubling(
-    a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, *, tol: float, max_iter: int
-) -> tuple[np.ndarray, bool]:
-    """Structure-preserving doubling: ``A_{k+1} = A_k W^-1 A_k``, ``G_{k+1} = G_k + A_k W^-1 G_k A_k'``,
-    ``H_{k+1} = H_k + A_k' H_k W^-1 A_k`` with ``W = I + G_k H_k``; ``H_k`` tends to ``X``."""
-    n = a.shape[0]
-    eye = np.eye(n)
-    A = a.copy()
-    G = _symmetric(b @ np.linalg.solve(r, b.T))
-    H = _symmetric(q.copy())
-    for _ in range(max_iter):
-        # one LU of W for both right-hand sides (numpy: scipy's lu_solve has ~10 ms overhead per call)
-        WAG = np.linalg.solve(eye + G @ H, np.hstack([A, G]))
-        WA, WG = WAG[:, :n], WAG[:, n:]
-        H_new = _symmetric(H + A.T @ (H @ WA))
-        G = _symmetric(G + A @ WG @ A.T)
-        A = A @ WA
-        if not np.isfinite(H_new).all():
-            return H_new, False
-        change = np.linalg.norm(H_new - H, 1)
-        H = H_new
-        if change <= tol * max(np.linalg.norm(H, 1), np.finfo(float).tiny):
-            return H, True
-    return H, False
-
-
-def dare_residual(a: np.ndarray, b: np.ndarray, q: np.ndarray, r: np.ndarray, X: np.ndarray) -> float:
-    """Relative residual ``||a'Xa - a'Xb (r + b'Xb)^-1 b'Xa + q - X||_F / max(1, ||X||_F)``."""
-    aXb = a.T @ X @ b
-    res = a.T @ X @ a - aXb @ np.linalg.solve(r + b.T @ X @ b, aXb.T) + q - X
-    return float(np.linalg.norm(res) / max(1.0, np.linalg.norm(X)))
 
 
 def _symmetric(M: np.ndarray) -> np.ndarray:
@@ -392,7 +289,15 @@ class LiftedKalmanFilter:
     def _steady_state_prior(self) -> np.ndarray:
         """Prior covariance ``P`` of the converged filter (dual DARE), with ``P C'`` and ``C P C' + R``."""
         if self._P_prior_ss is None:
-            P = solve_dare(self._F.T, self._H.T, self._Q, self._R, method=self._riccati_method)
+            P, info = solve_dare(self._F.T, self._H.T, self._Q, self._R,
+                                 method="auto" if self._riccati_method == "doubling" else self._riccati_method)
+            if info["fallback"]:
+                warnings.warn(
+                    "the doubling solution of the filter's Riccati equation was rejected; "
+                    "scipy.linalg.solve_discrete_are was used instead",
+                    NumericalWarning,
+                    stacklevel=3,
+                )
             self._P_prior_ss = P
             self._PHt = P @ self._H.T
             self._S = _symmetric(self._H @ self._PHt + self._R)

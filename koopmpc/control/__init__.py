@@ -1,0 +1,27 @@
+"""Controllers for lifted models: the paper's LQR baseline and constrained MPC.
+
+Both share an :class:`InputMap` (decision variables, their bounds, and the map to the plant's
+valve signals, exhaust ``v = 1 - u``) and the steady-state target of a pose
+(:func:`steady_state_target`). ``import koopmpc.control`` imports neither MuJoCo, matplotlib
+nor dask.
+"""
+
+from koopmpc.control.input_map import InputMap
+from koopmpc.control.lqr import LQR
+from koopmpc.control.mpc import MPC
+from koopmpc.control.steady_state import (
+    SteadyState,
+    SteadyStateSolver,
+    natural_z_ref,
+    steady_state_target,
+)
+
+__all__ = [
+    "LQR",
+    "MPC",
+    "InputMap",
+    "SteadyState",
+    "SteadyStateSolver",
+    "natural_z_ref",
+    "steady_state_target",
+]

@@ -1,0 +1,636 @@
+"""Constrained Koopman MPC, solved as a quadratic program that is built once.
+
+At every step the controller minimises over ``u_0..u_{N-1}``::
+
+    J = sum_{k=1..N}   (C z_k - y_ref)' Q (C z_k - y_ref)
+      + sum_{k=0..N-1} (u_k - u_ref)' R (u_k - u_ref)
+      + sum_{k=0..N-1} (u_k - u_{k-1})' S (u_k - u_{k-1})
+      [+ (z_N - z_ref)' P (z_N - z_ref)]                           (optional terminal cost)
+      [+ soft_penalty * sum_j s_j]                                  (optional soft output bounds)
+
+subject to ``z_{k+1} = A z_k + B (M u_k + c)`` (the lifted model, paper eq. liftedSystem, with the
+:class:`InputMap`'s ``model_u = M u + c``), ``lower <= u_k <= upper``, optionally
+``|u_k - u_{k-1}| <= du_max`` (``u_{-1}`` = the input applied last) and optionally
+``y_lower - s <= C z_k <= y_upper + s``, ``s >= 0``. The QP data are built at construction
+(:mod:`koopmpc.control.condensed`); a step only forms the linear term and calls a backend
+(:mod:`koopmpc.control.qp`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from koopmpc._validation import as_array, positive_float, positive_int, weight_matrix
+from koopmpc.control.condensed import MPCData, ParametricQP, condensed_qp, cost_scale, sparse_qp
+from koopmpc.control.input_map import InputMap
+from koopmpc.control.qp import QPInfo, QPSolver, make_solver
+from koopmpc.control.steady_state import SteadyStateSolver, _model_matrices
+from koopmpc.errors import KoopmpcError, NumericalWarning
+
+__all__ = ["MPC", "MPCPlan", "MPCStatus"]
+
+Fallback = Literal["shifted_plan", "reference_input"]
+
+
+@dataclass(slots=True)
+class MPCStatus:
+    """What the last solve did.
+
+    Attributes
+    ----------
+    solver : str
+        Backend name.
+    status : str
+        Backend status text (``"solved"`` on success), or the error a backend raised.
+    success : bool
+        Whether the QP was solved (otherwise a fallback was used).
+    iterations : int
+        Backend iterations.
+    solve_time_s : float
+        Wall time of the backend call, seconds.
+    step_time_s : float
+        Wall time of the whole call (linear term, solve, projection), seconds.
+    objective : float
+        The cost ``J`` of the solver's plan up to the terms that do not depend on the inputs
+        (physical units; NaN when the solve failed).
+    fallback : {None, "shifted_plan", "reference_input"}
+        ``None`` when the QP solution was used; otherwise the previous plan shifted by one step,
+        or the steady-state input ``u_ref`` projected onto the bounds.
+    formulation : str
+        ``"condensed"`` or ``"sparse"``.
+    """
+
+    solver: str
+    status: str
+    success: bool
+    iterations: int
+    solve_time_s: float
+    step_time_s: float
+    objective: float
+    fallback: Fallback | None
+    formulation: str
+
+
+@dataclass(frozen=True)
+class MPCPlan:
+    """The whole optimised input sequence and its predicted outputs.
+
+    Attributes
+    ----------
+    u : numpy.ndarray of shape (N, m)
+        Inputs ``u_0..u_{N-1}`` (``u[0]`` projected onto the first move's feasible set, the others
+        onto the bounds).
+    y : numpy.ndarray of shape (N, p)
+        Predicted outputs ``C z_k + d``, ``k = 1..N``, of the model under ``u``.
+    u_ref : numpy.ndarray of shape (m,)
+        The steady-state input the cost pulls toward.
+    cost : float
+        ``J`` of ``u`` (physical units, all terms).
+    status : MPCStatus
+    """
+
+    u: np.ndarray
+    y: np.ndarray
+    u_ref: np.ndarray
+    cost: float
+    status: MPCStatus
+
+
+class MPC:
+    r"""Constrained model predictive control of a lifted (Koopman) model.
+
+    Minimises over ``u_0..u_{N-1}``::
+
+        sum_{k=1..N} (C z_k - y_ref)^T Q (C z_k - y_ref) + sum_{k=0..N-1} (u_k - u_ref)^T R (u_k - u_ref)
+         + sum_{k=0..N-1} (u_k - u_{k-1})^T S (u_k - u_{k-1})
+
+    s.t. ``z_{k+1} = A z_k + B u_k`` (with the input map's ``v = 1 - u`` substituted for models
+    identified on all valve signals), the input map's bounds on every ``u_k``, optional rate
+    limits ``|u_k - u_{k-1}| <= du_max`` (``u_{-1}`` = input applied last), optional soft output
+    bounds (slack with exact-penalty weight) and an optional terminal cost
+    ``(z_N - z_ref)^T P (z_N - z_ref)``. Before the first move is known (after construction or
+    :meth:`reset` without ``u_prev``) the first move has no rate penalty or limit.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        Any object with ``A (n, n)``, ``B (n, k)``, ``C (p, n)``.
+    horizon : int
+        ``N >= 1`` moves.
+    Q : float, array_like (p,) or (p, p)
+        Output weight (e.g. per mm^2), symmetric PSD.
+    R : float, array_like (m,) or (m, m)
+        Input weight (per duty^2), symmetric PSD.
+    input_map : InputMap
+        Decision variables, their bounds and the map to the model's inputs.
+    S : float, array_like (m,) or (m, m)
+        Input-rate weight (per duty^2), symmetric PSD; 0 by default.
+    du_max : float or array_like (m,), optional
+        Rate limits (duty per sample, ``> 0``; ``inf`` entries are unlimited).
+    u_ref : array_like (m,), optional
+        Fixed input reference. By default the model's steady-state input for the tracked
+        output (as :meth:`LQR.target`), recomputed whenever ``y_ref - disturbance`` changes.
+    solver : {None, "daqp", "osqp", "clarabel", "cvxpy"} or QPSolver
+        Backend. ``None``: DAQP for the condensed formulation (measured fastest, exact),
+        OSQP for the sparse one.
+    formulation : {"condensed", "sparse"}
+        Inputs only as variables (prediction matrices precomputed), or states too.
+    terminal_cost : None, "lqr" or array_like (n, n)
+        ``P`` of the terminal cost. ``"lqr"``: ``P = X - C'QC`` with ``X`` the Riccati solution of
+        ``(A, B M, C'QC, R)`` (the output sum already weighs ``y_N``), so that the MPC cost is the
+        infinite-horizon LQR cost and the MPC reproduces :class:`LQR` whenever no constraint binds
+        (and ``S = 0``).
+    output_bounds : (lower, upper), optional
+        Soft bounds on the predicted outputs ``C z_k + d`` (scalars or ``(p,)``; ``+-inf`` where
+        unbounded).
+    soft_penalty : float, optional
+        Linear (exact) penalty per output unit of the largest violation of each bounded output;
+        default ``1e4 * N * max(1, |Q|_2)``.
+    time_limit : float, optional
+        Wall-time budget per solve, seconds (the backend stops and the fallback is used).
+    max_iter : int, optional
+        Iteration budget per solve.
+    warm_start : bool
+        Warm-start each solve from the previous one (DAQP: its working set; OSQP: the previous
+        solution shifted by one step).
+    solver_options : dict, optional
+        Backend settings (e.g. ``{"eps_abs": 1e-5}`` for OSQP).
+
+    Attributes
+    ----------
+    status : MPCStatus or None
+        Of the last :meth:`step` or :meth:`plan`.
+    qp : ParametricQP
+        The QP data (Hessian, linear-term maps, constraints).
+    backend : QPSolver
+        The backend solving it.
+
+    Raises
+    ------
+    KoopmpcError
+        For a bad configuration (horizon < 1, weights of wrong shape or not PSD, non-positive
+        rate limits, bounds in the wrong order, an unknown solver).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from types import SimpleNamespace
+    >>> from koopmpc.control import InputMap
+    >>> model = SimpleNamespace(A=np.array([[0.9]]), B=np.array([[0.1]]), C=np.array([[1.0]]))
+    >>> mpc = MPC(model, 10, Q=1.0, R=0.01, input_map=InputMap.box([-1.0], [1.0]))
+    >>> u = mpc.step(np.array([0.0]), np.array([5.0]))
+    >>> float(u[0]), mpc.status.success
+    (1.0, True)
+    """
+
+    def __init__(
+        self,
+        model: Any,
+        horizon: int,
+        Q: Any,
+        R: Any,
+        *,
+        input_map: InputMap,
+        S: Any = 0.0,
+        du_max: Any = None,
+        u_ref: Any = None,
+        solver: str | QPSolver | None = None,
+        formulation: Literal["condensed", "sparse"] = "condensed",
+        terminal_cost: Literal["lqr"] | Any | None = None,
+        output_bounds: tuple[Any, Any] | None = None,
+        soft_penalty: float | None = None,
+        time_limit: float | None = None,
+        max_iter: int | None = None,
+        warm_start: bool = True,
+        solver_options: dict[str, Any] | None = None,
+    ) -> None:
+        A, B, C = _model_matrices(model)
+        if not isinstance(input_map, InputMap):
+            raise KoopmpcError(f"input_map must be an InputMap, got {type(input_map).__name__}")
+        if formulation not in ("condensed", "sparse"):
+            raise KoopmpcError(f"formulation must be 'condensed' or 'sparse', got {formulation!r}")
+        N = positive_int(horizon, "horizon")
+        M, c = input_map.model_input_map(B.shape[1])
+        n, m, p = A.shape[0], M.shape[1], C.shape[0]
+        self.model, self.input_map, self.horizon, self.formulation = model, input_map, N, formulation
+        self.n_lift, self.n_inputs, self.n_outputs = n, m, p
+        self.Q = weight_matrix(Q, p, "Q")
+        self.R = weight_matrix(R, m, "R")
+        self.S = weight_matrix(S, m, "S")
+        Bu, w = B @ M, B @ c
+        self._lower, self._upper = input_map.lower, input_map.upper
+        self.du_max = self._parse_rate(du_max, m)
+        y_lower, y_upper = self._parse_output_bounds(output_bounds, p)
+        if soft_penalty is None:
+            soft_penalty = 1e4 * N * max(1.0, float(np.linalg.norm(self.Q, 2)))
+        self.soft_penalty = positive_float(soft_penalty, "soft_penalty")
+        self.time_limit = None if time_limit is None else positive_float(time_limit, "time_limit")
+        self.max_iter = None if max_iter is None else positive_int(max_iter, "max_iter")
+        self.warm_start = bool(warm_start)
+
+        # steady-state targets are affine in the tracked output: u_ref = u_ref0 + K_u y_t (probed once)
+        self._targets = SteadyStateSolver(model, input_map=input_map)
+        self._fixed_u_ref = None if u_ref is None else self._check_vector(u_ref, m, "u_ref")
+        P = self._terminal_weight(terminal_cost, A, Bu, C, n)
+        u_ref0, K_u, z_ref0, K_z = self._target_maps(P is not None)
+
+        data = MPCData(
+            A=A, B_u=Bu, w=w, C=C, horizon=N, Q=self.Q, R=self.R, S=self.S, P=P,
+            lower=self._lower, upper=self._upper, du_max=self.du_max, y_lower=y_lower, y_upper=y_upper,
+            soft_penalty=self.soft_penalty, u_ref0=u_ref0, K_u=K_u, z_ref0=z_ref0, K_z=K_z,
+            scale=cost_scale(A, Bu, C, N, self.Q, self.R, self.S),
+        )  # fmt: skip
+        self._data = data
+        self._u_ref0, self._K_u = u_ref0, K_u
+        self._build = condensed_qp if formulation == "condensed" else sparse_qp
+        self.qp = self._build(data)
+        self._check_hessian(self.qp)
+
+        if solver is None:
+            solver = "daqp" if formulation == "condensed" else "osqp"
+        options = dict(solver_options or {})
+        if isinstance(solver, str):
+            if solver.lower() == "daqp" and formulation == "sparse":
+                raise KoopmpcError("solver 'daqp' is dense: use formulation='condensed' with it")
+            self._make_backend = lambda: make_solver(solver, **options)
+        else:
+            template = copy.deepcopy(make_solver(solver))
+            self._make_backend = lambda: copy.deepcopy(template)
+        self.backend = self._setup_backend(self._make_backend() if isinstance(solver, str) else solver, self.qp)
+        self._free: tuple[ParametricQP, QPSolver] | None = None  # QP without u_{-1}, built on first use
+        self._extra_constraints: list[Any] = []
+        self._z_parameter: Any = None
+        self.status: MPCStatus | None = None
+        self.n_fallbacks = 0
+        self.reset()
+
+    # ------------------------------------------------------------------ construction helpers
+    @staticmethod
+    def _check_vector(value: Any, size: int, name: str) -> np.ndarray:
+        arr = as_array(value, name, ndim=(0, 1))
+        arr = np.broadcast_to(arr, (size,)).copy() if arr.ndim == 0 else arr
+        if arr.shape != (size,):
+            raise KoopmpcError(f"{name} must have shape ({size},), got {arr.shape}")
+        return arr
+
+    @staticmethod
+    def _parse_rate(du_max: Any, m: int) -> np.ndarray | None:
+        if du_max is None:
+            return None
+        arr = np.array(du_max, dtype=float)
+        if arr.ndim == 0:
+            arr = np.full(m, float(arr))
+        if arr.shape != (m,):
+            raise KoopmpcError(f"du_max must be a scalar or have shape ({m},), got {arr.shape}")
+        if np.isnan(arr).any() or np.any(arr <= 0):
+            raise KoopmpcError(f"du_max must be > 0 (inf for unlimited), got {arr.tolist()}")
+        return arr
+
+    @staticmethod
+    def _parse_output_bounds(bounds: Any, p: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if bounds is None:
+            return None, None
+        try:
+            lower, upper = bounds
+        except (TypeError, ValueError) as exc:
+            raise KoopmpcError("output_bounds must be a pair (lower, upper)") from exc
+        out = []
+        for name, value in (("output_bounds lower", lower), ("output_bounds upper", upper)):
+            arr = np.array(value, dtype=float)
+            arr = np.full(p, float(arr)) if arr.ndim == 0 else arr
+            if arr.shape != (p,) or np.isnan(arr).any():
+                raise KoopmpcError(f"{name} must be a scalar or have shape ({p},) without NaN, got {arr.shape}")
+            out.append(arr)
+        if np.any(out[0] > out[1]):
+            raise KoopmpcError("output_bounds lower must not exceed upper")
+        if np.all(np.isinf(out[0])) and np.all(np.isinf(out[1])):
+            return None, None
+        return out[0], out[1]
+
+    def _terminal_weight(self, terminal_cost: Any, A, Bu, C, n: int) -> np.ndarray | None:
+        if terminal_cost is None:
+            return None
+        if isinstance(terminal_cost, str):
+            if terminal_cost != "lqr":
+                raise KoopmpcError(f"terminal_cost must be None, 'lqr' or an (n, n) matrix, got {terminal_cost!r}")
+            from koopmpc.control.lqr import solve_dare
+
+            R = weight_matrix(self.R, self.n_inputs, "R", definite=True)  # the Riccati needs R > 0
+            Qz = C.T @ self.Q @ C
+            P, _ = solve_dare(A, Bu, Qz, R)
+            # the output sum already weighs y_N, so the cost-to-go beyond it is P - C'QC (PSD)
+            P = P - Qz
+            return 0.5 * (P + P.T)
+        P = as_array(terminal_cost, "terminal_cost", ndim=2)
+        if P.shape != (n, n):
+            raise KoopmpcError(f"terminal_cost must have shape ({n}, {n}), got {P.shape}")
+        return weight_matrix(P, n, "terminal_cost")
+
+    def _target_maps(self, with_state: bool):
+        """``u_ref = u_ref0 + K_u y_t`` and ``z_ref = z_ref0 + K_z y_t`` (affine: probed at 0 and unit vectors)."""
+        p, m = self.n_outputs, self.n_inputs
+        fixed = self._fixed_u_ref
+        base = self._targets.solve(np.zeros(p), u_ref=fixed, warn=False)
+        K_u, K_z = np.zeros((m, p)), np.zeros((self.n_lift, p)) if with_state else None
+        for j in range(p):
+            e = np.zeros(p)
+            e[j] = 1.0
+            ss = self._targets.solve(e, u_ref=fixed, warn=False)
+            if fixed is None:
+                K_u[:, j] = ss.u_ref - base.u_ref
+            if with_state:
+                K_z[:, j] = ss.z_ref - base.z_ref
+        u_ref0 = base.u_ref if fixed is None else fixed
+        return u_ref0, K_u, (base.z_ref if with_state else None), K_z
+
+    @staticmethod
+    def _check_hessian(qp: ParametricQP) -> None:
+        if qp.formulation != "condensed":
+            return
+        try:
+            np.linalg.cholesky(qp.H)
+        except np.linalg.LinAlgError:
+            import warnings
+
+            ridge = 1e-9 * float(np.mean(np.diag(qp.H)) or 1.0)
+            qp.H[np.diag_indices_from(qp.H)] += ridge
+            warnings.warn(
+                f"the MPC Hessian is singular (R = 0 and S = 0?); added a ridge {ridge:.3g} to solve it",
+                NumericalWarning,
+                stacklevel=3,
+            )
+
+    def _setup_backend(self, backend: QPSolver, qp: ParametricQP) -> QPSolver:
+        if not all(hasattr(backend, k) for k in ("setup", "solve", "set_limits")):
+            raise KoopmpcError(f"solver object must provide setup, solve and set_limits, got {type(backend).__name__}")
+        backend.set_limits(max_iter=self.max_iter, time_limit=self.time_limit)
+        backend.setup(qp.H, qp.A_ineq, qp.l_0, qp.u_0)
+        for fn in getattr(self, "_extra_constraints", []):
+            self._apply_constraints(backend, qp, fn)
+        return backend
+
+    # ------------------------------------------------------------------ state
+    def reset(self, u_prev: Any = None) -> None:
+        """Forget the warm start, the previous plan and (unless given) the last applied input.
+
+        Parameters
+        ----------
+        u_prev : array_like of shape (m,), optional
+            The input applied last (``u_{-1}`` of the rate terms); must lie within the bounds.
+        """
+        if u_prev is not None:
+            u_prev = self._check_vector(u_prev, self.n_inputs, "u_prev")
+            if not self.input_map.contains(u_prev, tol=0.0):
+                raise KoopmpcError(
+                    f"u_prev must lie within the input bounds [{self._lower}, {self._upper}], got {u_prev}"
+                )
+        self._u_prev: np.ndarray | None = u_prev
+        self._x_prev: np.ndarray | None = None
+        self._dual_prev: np.ndarray | None = None
+        self._plan: np.ndarray | None = None
+        self._plan_age = 0
+
+    @property
+    def u_prev(self) -> np.ndarray | None:
+        """The input applied last (``None`` before the first step).
+
+        Set it when the plant applied something other than the last :meth:`step`'s move (a
+        manual override, another controller); unlike :meth:`reset` this keeps the warm start.
+        """
+        return None if self._u_prev is None else self._u_prev.copy()
+
+    @u_prev.setter
+    def u_prev(self, value: Any) -> None:
+        u = self._check_vector(value, self.n_inputs, "u_prev")
+        if not self.input_map.contains(u, tol=0.0):
+            raise KoopmpcError(f"u_prev must lie within the input bounds [{self._lower}, {self._upper}], got {u}")
+        self._u_prev = u
+
+    def target(self, y_ref: Any, disturbance: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """Steady-state target ``(z_ref, u_ref)`` of the tracked output ``y_ref - disturbance``."""
+        y_t, _ = self._tracked(y_ref, disturbance)
+        ss = self._targets.solve(y_t, u_ref=self._fixed_u_ref, warn=False)
+        return ss.z_ref, ss.u_ref
+
+    # ------------------------------------------------------------------ solving
+    @staticmethod
+    def _vector(value: Any, size: int, name: str) -> np.ndarray:
+        """A finite float vector of shape ``(size,)`` (fast path for the control loop)."""
+        arr = np.asarray(value, dtype=float)
+        if arr.shape != (size,):
+            raise KoopmpcError(f"{name} must have shape ({size},), got {arr.shape}")
+        if not math.isfinite(arr.dot(arr)):  # NaN or inf somewhere (or an overflow: checked exactly)
+            as_array(arr, name)
+        return arr
+
+    def _tracked(self, y_ref: Any, disturbance: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        y = self._vector(y_ref, self.n_outputs, "y_ref")
+        if disturbance is None:
+            return y, None
+        d = self._vector(disturbance, self.n_outputs, "disturbance")
+        return y - d, d  # offset-free use: y = C z + d, so C z tracks y_ref - d
+
+    def _instance(self) -> tuple[ParametricQP, QPSolver]:
+        if self._u_prev is not None:
+            return self.qp, self.backend
+        if self._free is None:  # u_{-1} unknown: no rate term on the first move
+            qp = self._build(self._data, first_move_free=True)
+            self._check_hessian(qp)
+            self._free = (qp, self._setup_backend(self._make_backend(), qp))
+        return self._free
+
+    def _solve(self, z: Any, y_ref: Any, disturbance: Any) -> tuple[np.ndarray, float]:
+        """Solve (or fall back); returns the plan ``(N, m)`` (first move projected) and the start time."""
+        t0 = time.perf_counter()
+        zz = self._vector(z, self.n_lift, "z")
+        y_t, d = self._tracked(y_ref, disturbance)
+        qp, backend = self._instance()
+        u_prev = self._u_prev
+        q = qp.linear_term(zz, y_t, u_prev)
+        lo = hi = None
+        if not qp.bounds_static:
+            lo, hi = qp.bounds(zz, d, u_prev)
+        if self._z_parameter is not None and "z" in getattr(backend, "parameters", {}):
+            backend.parameters["z"].value = zz  # cvxpy: user constraints on the predicted outputs
+        warm = None
+        if self.warm_start and self._x_prev is not None and self._x_prev.size == qp.n_variables:
+            if backend.name == "daqp":
+                warm = (None, None)  # DAQP reuses its own working set
+            else:
+                dual = None
+                if self._dual_prev is not None and self._dual_prev.size == qp.dual_shift.size:
+                    dual = np.where(qp.dual_shift >= 0, self._dual_prev[qp.dual_shift], 0.0)
+                warm = (self._x_prev[qp.x_shift], dual)
+        try:
+            x, info = backend.solve(q, lo, hi, warm)
+        except Exception as exc:  # never raise in the loop: report and fall back
+            x = None
+            info = QPInfo(f"error: {type(exc).__name__}: {exc}", False, 0, time.perf_counter() - t0, math.nan)
+        N, m, nu = self.horizon, self.n_inputs, qp.n_u
+        fallback: Fallback | None = None
+        if info.success and x is not None and math.isfinite(x[:nu].sum()):
+            U = x[:nu].reshape(N, m).copy()
+            self._x_prev, self._dual_prev = x, info.dual
+        else:
+            self._x_prev = self._dual_prev = None
+            if self._plan is not None and self._plan_age < N - 1:
+                U = np.vstack([self._plan[1:], self._plan[-1:]])
+                fallback = "shifted_plan"
+            else:
+                U = np.tile(self._u_ref0 + self._K_u @ y_t, (N, 1))
+                fallback = "reference_input"
+            self.n_fallbacks += 1
+        # the first move is feasible exactly, whatever the solver tolerance
+        lo1, hi1 = self._lower, self._upper
+        if self.du_max is not None and u_prev is not None:
+            lo1 = np.maximum(lo1, u_prev - self.du_max)
+            hi1 = np.minimum(hi1, u_prev + self.du_max)
+        U[0] = np.minimum(np.maximum(U[0], lo1), hi1)
+        self.status = MPCStatus(
+            solver=backend.name,
+            status=info.status,
+            success=fallback is None,
+            iterations=info.iterations,
+            solve_time_s=info.solve_time_s,
+            step_time_s=0.0,
+            objective=info.objective / qp.scale if fallback is None else math.nan,
+            fallback=fallback,
+            formulation=qp.formulation,
+        )
+        return U, t0
+
+    def step(self, z: Any, y_ref: Any, disturbance: Any = None) -> np.ndarray:
+        """Solve the MPC problem from ``z`` and return the first move (and remember it as applied).
+
+        Parameters
+        ----------
+        z : array_like of shape (n,)
+            Current (estimated) lifted state.
+        y_ref : array_like of shape (p,)
+            Desired output.
+        disturbance : array_like of shape (p,), optional
+            Estimated output disturbance ``d`` (``y = C z + d``); ``y_ref - d`` is tracked and the
+            output bounds apply to ``C z_k + d``.
+
+        Returns
+        -------
+        numpy.ndarray of shape (m,)
+            Within the bounds and the rate limits around the previous move exactly. When the
+            solver fails the move comes from the fallback (see :attr:`status`); this method
+            does not raise for solver trouble.
+        """
+        U, t0 = self._solve(z, y_ref, disturbance)
+        status = self.status
+        # a reference-input fallback is no plan to shift: later failures fall back to it again
+        self._plan = None if status.fallback == "reference_input" else U
+        self._plan_age = self._plan_age + 1 if status.fallback == "shifted_plan" else 0
+        u = U[0]
+        self._u_prev = u.copy()
+        status.step_time_s = time.perf_counter() - t0
+        return u.copy()
+
+    def plan(self, z: Any, y_ref: Any, disturbance: Any = None) -> MPCPlan:
+        """The whole optimised input sequence and predicted outputs (nothing is applied).
+
+        Parameters
+        ----------
+        z, y_ref, disturbance
+            As for :meth:`step`.
+
+        Returns
+        -------
+        MPCPlan
+        """
+        U, t0 = self._solve(z, y_ref, disturbance)
+        if self.horizon > 1:
+            U[1:] = np.minimum(np.maximum(U[1:], self._lower), self._upper)
+        zz = self._vector(z, self.n_lift, "z")
+        y_t, d = self._tracked(y_ref, disturbance)
+        u_ref = self._u_ref0 + self._K_u @ y_t
+        Y = self._predict(zz, U)
+        cost = self._cost(zz, U, Y, y_t, u_ref)
+        self.status.step_time_s = time.perf_counter() - t0
+        return MPCPlan(u=U, y=Y if d is None else Y + d, u_ref=u_ref, cost=cost, status=self.status)
+
+    def _predict(self, z: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """Model outputs ``C z_k``, ``k = 1..N``, under the inputs ``U``."""
+        data = self._data
+        Y = np.empty((self.horizon, self.n_outputs))
+        zk = z
+        for k in range(self.horizon):
+            zk = data.A @ zk + data.B_u @ U[k] + data.w
+            Y[k] = data.C @ zk
+        self._z_terminal = zk
+        return Y
+
+    def _cost(self, z: np.ndarray, U: np.ndarray, Y: np.ndarray, y_t: np.ndarray, u_ref: np.ndarray) -> float:
+        e = Y - y_t
+        du = np.diff(U, axis=0, prepend=U[:1] if self._u_prev is None else self._u_prev[None])
+        cost = np.einsum("ki,ij,kj->", e, self.Q, e)
+        cost += np.einsum("ki,ij,kj->", U - u_ref, self.R, U - u_ref)
+        cost += np.einsum("ki,ij,kj->", du, self.S, du)
+        if self._data.P is not None:
+            z_ref = self._data.z_ref0 + self._data.K_z @ y_t
+            dz = self._z_terminal - z_ref
+            cost += dz @ self._data.P @ dz
+        return float(cost)
+
+    # ------------------------------------------------------------------ cvxpy extensions
+    def add_constraints(self, constraints: Any) -> None:
+        """Add cvxpy constraints to every later solve (``solver="cvxpy"`` only).
+
+        Parameters
+        ----------
+        constraints : callable
+            ``constraints(U, Y) -> list of cvxpy constraints`` with the cvxpy expressions
+            ``U (N, m)`` of the inputs and ``Y (N, p)`` of the predicted model outputs
+            ``C z_k`` (``k = 1..N``, the current state enters as a Parameter). The first move
+            returned by :meth:`step` is still projected onto the bounds and rate limits only.
+        """
+        if getattr(self.backend, "name", None) != "cvxpy":
+            raise KoopmpcError("add_constraints needs solver='cvxpy'")
+        if not callable(constraints):
+            raise KoopmpcError(f"constraints must be a callable (U, Y) -> list, got {type(constraints).__name__}")
+        self._extra_constraints.append(constraints)
+        instances = [(self.qp, self.backend)] + ([self._free] if self._free is not None else [])
+        for qp, backend in instances:
+            self._apply_constraints(backend, qp, constraints)
+        self._x_prev = None
+
+    def cvxpy_variables(self) -> dict[str, Any]:
+        """The cvxpy objects of the main problem: ``problem``, ``x``, ``U (N, m)``, ``Y (N, p)``, ``z``."""
+        if getattr(self.backend, "name", None) != "cvxpy":
+            raise KoopmpcError("cvxpy_variables needs solver='cvxpy'")
+        U, Y = self._expressions(self.backend, self.qp)
+        return {"problem": self.backend.problem, "x": self.backend.x, "U": U, "Y": Y, "z": self.backend.parameters["z"]}
+
+    def _expressions(self, backend: Any, qp: ParametricQP) -> tuple[Any, Any]:
+        import cvxpy as cp
+
+        N, m, n = self.horizon, self.n_inputs, self.n_lift
+        z = self._z_parameter = backend.add_parameter("z", (n,))
+        x = backend.x
+        U = cp.reshape(x[: qp.n_u], (N, m), order="C")
+        pred = qp.prediction
+        if qp.formulation == "condensed":
+            Y = cp.reshape(pred["Phi"] @ z + pred["Gamma"] @ x[: qp.n_u] + pred["psi"], (N, -1), order="C")
+        else:
+            Y = cp.reshape(x[qp.n_u : qp.n_u + N * n], (N, n), order="C") @ pred["C"].T
+        return U, Y
+
+    def _apply_constraints(self, backend: Any, qp: ParametricQP, fn: Any) -> None:
+        U, Y = self._expressions(backend, qp)
+        backend.add_constraints(list(fn(U, Y)))
+
+    def __repr__(self) -> str:
+        return (
+            f"MPC(n_lift={self.n_lift}, n_inputs={self.n_inputs}, n_outputs={self.n_outputs}, "
+            f"horizon={self.horizon}, formulation={self.formulation!r}, "
+            f"solver={getattr(self.backend, 'name', type(self.backend).__name__)!r})"
+        )
