@@ -172,7 +172,7 @@ class LQR:
         law: Literal["steady_state", "paper"] = "steady_state",
         target: Literal["steady_state", "equilibrium", "natural"] = "steady_state",
         riccati: RiccatiMethod = "auto",
-        tol: float = 1e-6,
+        tol: float = 1e-3,
     ) -> None:
         if law not in ("steady_state", "paper"):
             raise KoopmpcError(f"law must be 'steady_state' or 'paper', got {law!r}")

@@ -118,7 +118,7 @@ class SteadyStateSolver:
         model: Any,
         *,
         input_map: InputMap | None = None,
-        tol: float = 1e-6,
+        tol: float = 1e-3,
         method: Literal["least_squares", "equilibrium"] = "least_squares",
     ) -> None:
         if method not in ("least_squares", "equilibrium"):
@@ -218,7 +218,7 @@ def steady_state_target(
     *,
     u_ref: Any = None,
     input_map: InputMap | None = None,
-    tol: float = 1e-6,
+    tol: float = 1e-3,
     method: Literal["least_squares", "equilibrium"] = "least_squares",
 ) -> SteadyState:
     """Steady-state target ``(z_ref, u_ref)`` of ``model`` for the pose ``y_ref``.
