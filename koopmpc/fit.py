@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
@@ -94,8 +95,8 @@ class HDMDAccumulator:
     def add_dataset(self, data: Dataset, *, chunk_rows: int = DEFAULT_CHUNK_ROWS, progress: Any = None) -> None:
         """Lift ``data`` chunk by chunk and add its pairs.
 
-        Episodes without NaN lifted by plain :class:`~koopmpc.observables.Delays` take the
-        Hankel fast path (:meth:`add_delay_episode`), which never forms the lifted matrices.
+        Episodes lifted by plain :class:`~koopmpc.observables.Delays` take the Hankel fast path
+        (:meth:`add_delay_episode`), which never forms the lifted matrices.
         """
         if data.n_outputs != self.n_outputs or data.n_inputs != self.n_inputs:
             raise KoopmpcError(
@@ -103,74 +104,62 @@ class HDMDAccumulator:
                 f"{self.n_outputs} and {self.n_inputs}"
             )
         hankel = self.exploit_structure and type(self.observables) is Delays and not self.fit_output
-        for episode in data.episodes:
-            y, u = next(episode.iter_arrays())
-            if hankel and y.shape[0] > self.observables.offset + 1 and np.isfinite(y).all():
+        for y, u in data.iter_arrays():
+            if hankel:
                 self.add_delay_episode(y, u)
                 if progress is not None:
                     progress.update(y.shape[0])
                 continue
+            episode = Dataset(y, u, data.dt)
             for chunk in self.observables.snapshot_chunks(episode, chunk_rows=chunk_rows):
                 self.add(chunk)
                 if progress is not None:
                     progress.update(chunk.Z.shape[0] + chunk.n_dropped)
 
     def add_delay_episode(self, y: np.ndarray, u: np.ndarray) -> None:
-        """Add one NaN-free episode lifted by ``Delays`` using the Hankel structure of the sums.
+        """Add one episode lifted by ``Delays`` through the Hankel structure of the sums.
 
-        Every block of ``G`` and ``H`` is a lagged product ``S(a, i, b, j) = sum_t a_{t-i}
-        b_{t-j}^T`` of the signals ``a, b in {y, u}`` over the pairs ``t = t0 .. t1``. Shifting
-        both lags by one only moves the summation window by one sample, so all blocks with the
-        same lag difference follow from one full product plus a few rank-one edge terms:
-        ``O((d + 2) p^2 T)`` work instead of ``O((d + 1)^2 p^2 T)``, and no lifted matrix.
+        With ``w_t = [y_t; u_t]``, the regressors ``[z_t; u_t]`` and the target ``y_{t+1}`` are
+        blocks of the window ``[w_{t+1}; w_t; ...; w_{t-L}]``, ``L = max(d, d_u)``. Over a run of
+        consecutive pairs ``t = a .. b-1`` the window's Gram matrix is block Toeplitz up to edge
+        terms, ``M[i+1, j+1] = M[i, j] + w_{a-1-i} w_{a-1-j}^T - w_{b-1-i} w_{b-1-j}^T``, so only
+        its first block row needs a pass over the data (``L + 2`` products of ``(p + m)``-wide
+        views, nothing lifted) and every other block costs two rank-one updates. Pairs touched
+        by NaN split the episode into runs of good pairs, each summed exactly.
         """
         obs = self.observables
-        d, du, off = obs.n_delays, obs.input_delays, obs.offset
-        t0, t1 = off, y.shape[0] - 2  # pairs (t, t+1)
-        sig = {"y": y, "u": u}
-        # [z_t; u_t] = [y_t .. y_{t-d}, u_{t-1} .. u_{t-du}, u_t] as (signal, lag) blocks
-        blocks = [("y", i) for i in range(d + 1)] + [("u", i) for i in range(1, du + 1)] + [("u", 0)]
-        sizes = [sig[a].shape[1] for a, _ in blocks]
-        starts = np.concatenate([[0], np.cumsum(sizes)])
-        base: dict[tuple[str, int, str, int], np.ndarray] = {}
+        d, du = obs.n_delays, obs.input_delays
+        p, m = self.n_outputs, self.n_inputs
+        q, L = p + m, obs.offset
+        T = y.shape[0]
+        if T < L + 2:
+            return
+        t = np.arange(L, T - 1)  # candidate pairs (t, t+1)
+        bad = ~np.isfinite(y).all(axis=1)
+        if bad.any():
+            # pair t uses the y rows t-d .. t+1
+            seen = np.concatenate([[0], np.cumsum(bad)])
+            ok = seen[t + 2] - seen[t - d] == 0
+        else:
+            ok = np.ones(t.size, dtype=bool)
+        w = np.hstack([y, u])
 
-        def window(a: str, lag: int, lo: int, hi: int) -> np.ndarray:
-            return sig[a][lo - lag : hi + 1 - lag]
+        def pos(lag: int, cols: np.ndarray) -> np.ndarray:
+            return (lag + 1) * q + cols  # lag -1 is the block of w_{t+1}
 
-        def lagged(a: str, i: int, b: str, j: int) -> np.ndarray:
-            r = min(i, j)
-            if t0 - (i - r) < 0 or t0 - (j - r) < 0:
-                # the moved window would leave the episode: one direct product instead
-                return window(a, i, t0, t1).T @ window(b, j, t0, t1)
-            key, mirror = (a, i - r, b, j - r), (b, j - r, a, i - r)
-            if key not in base:
-                if mirror in base:
-                    base[key] = base[mirror].T
-                else:
-                    base[key] = window(a, i - r, t0, t1).T @ window(b, j - r, t0, t1)
-            out = base[key].copy()
-            # sum over t in [t0, t1] of a_{t-i} b_{t-j}^T = the base window moved by -r
-            if r > 0:
-                add_lo, add_hi, rem_lo, rem_hi = t0 - r, t0 - 1, t1 - r + 1, t1
-            elif r < 0:
-                add_lo, add_hi, rem_lo, rem_hi = t1 + 1, t1 - r, t0, t0 - r - 1
-            else:
-                return out
-            i0, j0 = i - r, j - r
-            out += window(a, i0, add_lo, add_hi).T @ window(b, j0, add_lo, add_hi)
-            out -= window(a, i0, rem_lo, rem_hi).T @ window(b, j0, rem_lo, rem_hi)
-            return out
-
-        for bi, (a, i) in enumerate(blocks):
-            for bj in range(bi, len(blocks)):
-                b, j = blocks[bj]
-                blk = lagged(a, i, b, j)
-                self.gram[starts[bi] : starts[bi + 1], starts[bj] : starts[bj + 1]] += blk
-                if bj != bi:
-                    self.gram[starts[bj] : starts[bj + 1], starts[bi] : starts[bi + 1]] += blk.T
-            # the unknown rows of [A B] predict y_{t+1}: signal y at lag -1
-            self.cross[starts[bi] : starts[bi + 1]] += lagged(a, i, "y", -1)
-        self.n_pairs += t1 - t0 + 1
+        phi = np.concatenate(
+            [pos(k, np.arange(p)) for k in range(d + 1)]
+            + [pos(k, p + np.arange(m)) for k in range(1, du + 1)]
+            + [pos(0, p + np.arange(m))]
+        )
+        target = pos(-1, np.arange(p))
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
+        for start, stop in zip(edges[::2], edges[1::2]):
+            M = _window_gram(w, int(t[start]), int(t[stop - 1]) + 1, L)
+            self.gram += M[np.ix_(phi, phi)]
+            self.cross += M[np.ix_(phi, target)]
+        self.n_pairs += int(ok.sum())
+        self.n_dropped += int((~ok).sum())
 
     def merge(self, other: HDMDAccumulator) -> HDMDAccumulator:
         """Add another accumulator's sums into this one (for parallel / distributed fits)."""
@@ -193,7 +182,8 @@ class HDMDAccumulator:
             Sample period in seconds, stored in the model.
         rcond : float, optional
             Relative cut-off on the singular values of ``[Z; U]`` below which directions are
-            treated as zero (minimum-norm solution). Default: ``sqrt((n + m) * eps)``, the
+            treated as zero (minimum-norm solution). Default: a Cholesky solve when the scaled
+            Gram matrix is well conditioned, else a cut-off at ``sqrt((n + m) * eps)``, the
             precision the Gram formulation resolves.
         ridge : float
             Tikhonov weight ``>= 0`` added to the diagonal of the Gram matrix (absolute, in the
@@ -228,16 +218,7 @@ class HDMDAccumulator:
         gs = self.gram * scale[:, None] * scale[None, :]
         if ridge:
             gs[np.diag_indices(q)] += ridge * scale**2
-        evals, evecs = np.linalg.eigh(gs)
-        top = max(evals[-1], 0.0)
-        if rcond is None:
-            cutoff = q * np.finfo(float).eps * top
-        else:
-            if not np.isfinite(rcond) or rcond < 0:
-                raise KoopmpcError(f"rcond must be a finite number >= 0, got {rcond}")
-            cutoff = max(float(rcond) ** 2, q * np.finfo(float).eps) * top
-        keep = evals > cutoff
-        rank = int(keep.sum())
+        theta, rank, cond = _solve_normal_equations(gs, scale[:, None] * self.cross, rcond)
         if rank < q:
             warnings.warn(
                 f"HDMD regression is rank deficient: effective rank {rank} of {q} regressors "
@@ -245,8 +226,7 @@ class HDMDAccumulator:
                 NumericalWarning,
                 stacklevel=3,
             )
-        inv = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T
-        theta = scale[:, None] * (inv @ (scale[:, None] * self.cross))  # (q, n_unknown)
+        theta = scale[:, None] * theta  # (q, n_unknown)
         AB = np.zeros((n, q))
         AB[self.unknown] = theta.T
         known = np.flatnonzero(self.shift >= 0)
@@ -258,7 +238,6 @@ class HDMDAccumulator:
         else:
             C = np.zeros((p, n))
             C[np.arange(p), self.observables.output_indices(p, m)] = 1.0
-        cond = float(evals[-1] / evals[keep][0]) if rank else np.inf
         model = KoopmanModel(A, B, C, dt, observables=self.observables)
         model.fit_info = {
             "n_pairs": self.n_pairs,
@@ -271,6 +250,71 @@ class HDMDAccumulator:
             "structure_rows_fixed": int(known.size),
         }
         return model
+
+
+
+def _solve_normal_equations(gs: np.ndarray, rhs: np.ndarray, rcond: float | None) -> tuple[np.ndarray, int, float]:
+    """Minimum-norm solution of ``gs x = rhs`` for a scaled Gram matrix ``gs`` (unit diagonal).
+
+    A well-conditioned ``gs`` is solved by Cholesky (condition estimated by LAPACK ``pocon``);
+    otherwise, or when ``rcond`` is given, by its eigen-decomposition with eigenvalues below
+    ``max(rcond**2, q eps) * lambda_max`` treated as zero (the pseudo-inverse of eq.
+    ABdefinition, resolved to the precision the Gram formulation has).
+
+    Returns
+    -------
+    x : ndarray, shape rhs.shape
+    rank : int
+        Effective rank.
+    cond : float
+        Condition number of ``gs`` (estimated on the Cholesky path).
+    """
+    q = gs.shape[0]
+    eps = np.finfo(float).eps
+    if rcond is None:
+        try:
+            factor = scipy.linalg.cho_factor(gs, check_finite=False)
+            inv_cond, info = scipy.linalg.lapack.dpocon(factor[0], np.abs(gs).sum(axis=0).max())
+            if info == 0 and inv_cond > 1e3 * q * eps:
+                return scipy.linalg.cho_solve(factor, rhs, check_finite=False), q, float(1.0 / inv_cond)
+        except np.linalg.LinAlgError:
+            pass  # not positive definite: rank deficient, use the eigen-decomposition
+    elif not np.isfinite(rcond) or rcond < 0:
+        raise KoopmpcError(f"rcond must be a finite number >= 0, got {rcond}")
+    evals, evecs = np.linalg.eigh(gs)
+    top = max(evals[-1], 0.0)
+    cutoff = (q * eps if rcond is None else max(float(rcond) ** 2, q * eps)) * top
+    keep = evals > cutoff
+    inv = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T
+    rank = int(keep.sum())
+    return inv @ rhs, rank, float(evals[-1] / evals[keep][0]) if rank else float("inf")
+
+
+def _window_gram(w: np.ndarray, a: int, b: int, L: int) -> np.ndarray:
+    """``M[i, j] = sum_{t=a}^{b-1} w_{t-i} w_{t-j}^T`` for lags ``i, j = -1 .. L`` as one matrix.
+
+    The first block row is computed from the data; the rest by the Toeplitz recursion with
+    rank-one edge corrections (see :meth:`HDMDAccumulator.add_delay_episode`).
+    """
+    q = w.shape[1]
+    nb = L + 2
+    M = np.empty((nb * q, nb * q))
+
+    def blk(i: int) -> slice:
+        return slice((i + 1) * q, (i + 2) * q)
+
+    top = w[a + 1 : b + 1]
+    for j in range(-1, L + 1):
+        M[blk(-1), blk(j)] = top.T @ w[a - j : b - j]
+    for i in range(-1, L):
+        for j in range(i, L):
+            M[blk(i + 1), blk(j + 1)] = (
+                M[blk(i), blk(j)] + np.outer(w[a - 1 - i], w[a - 1 - j]) - np.outer(w[b - 1 - i], w[b - 1 - j])
+            )
+    for i in range(-1, L + 1):  # mirror the upper block triangle
+        for j in range(i + 1, L + 1):
+            M[blk(j), blk(i)] = M[blk(i), blk(j)].T
+    return M
 
 
 def fit_hdmd(
