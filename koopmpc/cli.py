@@ -169,7 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-mm", type=float, default=None, help="marker noise std in mm (default 0.1)")
     p.add_argument("--workers", type=int, default=None, help="processes for the sweeps (default: all cores)")
     p.add_argument("--executor", choices=["process", "sequential", "dask"], default="process")
-    p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786")
+    p.add_argument("--scheduler", default=None,
+                   help="Dask scheduler address, e.g. tcp://host:8786 (without one, --executor dask "
+                   "starts a local cluster)")
     _add_common(p)
     p.set_defaults(func=cmd_reproduce)
 

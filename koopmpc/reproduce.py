@@ -344,18 +344,18 @@ def run_reproduction(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    ex = get_executor(executor, max_workers=config.workers, scheduler=scheduler)
-    ctx = _Context(config, out, ex)
-    ctx.summary["bounds_violations"] = 0
     timings: dict[str, float] = {}
-    for name, step in STEPS:
-        if name == "closed-loop MPC" and not config.closed_loop:
-            continue
-        ts = time.perf_counter()
-        print(f"[koopmpc reproduce] {name} ...", flush=True)
-        step(ctx)
-        timings[name] = round(time.perf_counter() - ts, 2)
-        print(f"[koopmpc reproduce] {name} done in {timings[name]:.1f} s", flush=True)
+    with get_executor(executor, max_workers=config.workers, scheduler=scheduler) as ex:
+        ctx = _Context(config, out, ex)
+        ctx.summary["bounds_violations"] = 0
+        for name, step in STEPS:
+            if name == "closed-loop MPC" and not config.closed_loop:
+                continue
+            ts = time.perf_counter()
+            print(f"[koopmpc reproduce] {name} ...", flush=True)
+            step(ctx)
+            timings[name] = round(time.perf_counter() - ts, 2)
+            print(f"[koopmpc reproduce] {name} done in {timings[name]:.1f} s", flush=True)
     ctx.summary["runtime_s"] = time.perf_counter() - t0
     ctx.summary["step_runtime_s"] = timings
     ctx.summary["config"] = _jsonable(asdict(config))
