@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from koopmpc._json import to_jsonable
 from koopmpc.data import Dataset
 from koopmpc.errors import NumericalWarning
 from koopmpc.experiments.observables_study import add_marker_noise, run_observables_study
@@ -344,8 +345,14 @@ def run_reproduction(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    from threadpoolctl import threadpool_limits
+
     timings: dict[str, float] = {}
-    with get_executor(executor, max_workers=config.workers, scheduler=scheduler) as ex:
+    # one BLAS thread in this process as in the workers: results are then bit-identical
+    # whichever executor runs the sweeps, and two processes do not oversubscribe two cores
+    with threadpool_limits(limits=1, user_api="blas"), get_executor(
+        executor, max_workers=config.workers, scheduler=scheduler
+    ) as ex:
         ctx = _Context(config, out, ex)
         ctx.summary["bounds_violations"] = 0
         for name, step in STEPS:
@@ -358,9 +365,9 @@ def run_reproduction(
             print(f"[koopmpc reproduce] {name} done in {timings[name]:.1f} s", flush=True)
     ctx.summary["runtime_s"] = time.perf_counter() - t0
     ctx.summary["step_runtime_s"] = timings
-    ctx.summary["config"] = _jsonable(asdict(config))
+    ctx.summary["config"] = to_jsonable(asdict(config))
     ctx.summary["figures"] = ctx.figures
-    (out / "summary.json").write_text(json.dumps(_jsonable(ctx.summary), indent=2))
+    (out / "summary.json").write_text(json.dumps(to_jsonable(ctx.summary), indent=2))
     header = (
         "# koopmpc reproduction of Haggerty et al., *Modeling, Reduction, and Control of a Helically "
         "Actuated Inertial Soft Robotic Arm via the Koopman Operator*\n\n"
@@ -370,19 +377,3 @@ def run_reproduction(
     )
     (out / "report.md").write_text(header + "\n" + "\n".join(ctx.report))
     return ctx.summary
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, (np.floating, float)):
-        return float(x) if np.isfinite(x) else None
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x

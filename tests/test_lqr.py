@@ -273,3 +273,21 @@ def test_status_objective_is_the_cost_to_go_of_the_rollout():
     cost = np.sum((dz @ model.C.T) ** 2) * 2.0 + np.sum(du**2) * 0.5
     assert lqr.status.objective == pytest.approx(cost, rel=1e-9)
     assert lqr.status.success and lqr.status.fallback is None and lqr.status.step_time_s > 0
+
+
+def test_deploy_clipping_clips_the_unconstrained_rollout():
+    """clip="deploy" (default): eq. optControl rolled out without bounds, then limited."""
+    model = random_model(6, 2, 2, seed=3)
+    im = InputMap.box([-0.5, -0.5], [0.5, 0.5])
+    lqr = LQR(model, 10.0, 0.1, input_map=im)
+    free = LQR(model, 10.0, 0.1)  # same gain, no bounds
+    y_ref = np.array([2.0, -1.0])
+    U_free = free.plan(np.zeros(6), y_ref, 80)
+    U = lqr.plan(np.zeros(6), y_ref, 80)
+    np.testing.assert_allclose(lqr.last_plan_info.u_unclipped, U_free, atol=1e-12)
+    np.testing.assert_allclose(U, np.clip(U_free, -0.5, 0.5), atol=0.0)
+    assert lqr.last_plan_info.n_clipped == int(np.any(np.abs(U_free) > 0.5, axis=1).sum()) > 0
+    # the stored prediction is the model's response to the commands returned
+    np.testing.assert_allclose(lqr.last_plan_info.y_pred, model.simulate(np.zeros(6), U), atol=1e-9)
+    with pytest.raises(KoopmpcError, match="clip"):
+        lqr.plan(np.zeros(6), y_ref, 5, clip="never")

@@ -103,12 +103,15 @@ class LQRPlan:
         Predicted outputs ``C z``.
     n_clipped : int
         Number of steps whose unconstrained input left the bounds.
+    u_unclipped : numpy.ndarray of shape (steps, m), optional
+        With ``clip="deploy"``: the law's sequence before it was limited to the bounds.
     """
 
     u: np.ndarray
     z: np.ndarray
     y_pred: np.ndarray
     n_clipped: int
+    u_unclipped: np.ndarray | None = None
 
 
 # ---------------------------------------------------------------------------------- LQR
@@ -309,13 +312,51 @@ class LQR:
         """Alias of :meth:`control`, so LQR and MPC share the controller interface ``step(z, y_ref)``."""
         return self.control(z, y_ref, disturbance)
 
-    def plan(self, z0: Any, y_ref: Any, steps: int, disturbance: Any = None) -> np.ndarray:
+    def with_options(self, *, law: str | None = None, target: str | None = None) -> LQR:
+        """The same regulator (gain and Riccati solution shared, no new solve) with another law or target.
+
+        Parameters
+        ----------
+        law : {"steady_state", "paper"}, optional
+        target : {"steady_state", "natural"}, optional
+            ``"equilibrium"`` needs its own steady-state solver: construct a new LQR for it.
+        """
+        import copy
+
+        out = copy.copy(self)
+        if law is not None:
+            if law not in ("steady_state", "paper"):
+                raise KoopmpcError(f"law must be 'steady_state' or 'paper', got {law!r}")
+            out.law = law
+        if target is not None and target != self.target_kind:
+            if "equilibrium" in (target, self.target_kind) or target not in ("steady_state", "natural"):
+                raise KoopmpcError(
+                    f"with_options can switch target between 'steady_state' and 'natural', got {target!r}; "
+                    "construct a new LQR for an 'equilibrium' target"
+                )
+            out.target_kind = target
+            out._last_target = None  # the cached target belongs to the other kind
+        return out
+
+    def plan(
+        self,
+        z0: Any,
+        y_ref: Any,
+        steps: int,
+        disturbance: Any = None,
+        *,
+        clip: Literal["deploy", "rollout"] = "deploy",
+    ) -> np.ndarray:
         """Open-loop command sequence from ``z0`` toward ``y_ref`` (paper eq. optControl).
 
-        The law is rolled forward on the model, ``u_i = law(z_i)`` limited to the bounds,
-        ``z_{i+1} = A z_i + B (M u_i + c)``, so the predicted trajectory is the one the returned
-        (bounded) commands produce. Details (states, predicted outputs, clipped steps) are kept
-        in :attr:`last_plan_info`.
+        The law is rolled forward on the model, ``u_i = law(z_i)``, ``z_{i+1} = A z_i + B (M u_i
+        + c)``, and the sequence is limited to the input map's bounds (the baseline has no
+        constraint handling). ``clip="deploy"`` (default, the paper's procedure and the issue's
+        definition) rolls the law out unconstrained and clips the finished sequence, as the
+        valves clip what they are sent; ``clip="rollout"`` clips inside the rollout, so the law
+        reacts to the saturation (on the arm this chattered between the bounds: it is a
+        different, not a better, controller). Either way :attr:`last_plan_info` holds the
+        model's prediction for the commands actually returned and the number of clipped steps.
 
         Parameters
         ----------
@@ -335,12 +376,24 @@ class LQR:
         U = np.empty((steps, self.n_inputs))
         Z = np.empty((steps + 1, self.n_lift))
         Z[0] = z
+        if clip not in ("deploy", "rollout"):
+            raise KoopmpcError(f"clip must be 'deploy' or 'rollout', got {clip!r}")
         n_clipped = 0
         for i in range(steps):
-            U[i], clipped = self._limit(self._law(Z[i], z_ref, u_ref))
-            n_clipped += clipped
+            u = self._law(Z[i], z_ref, u_ref)
+            if clip == "rollout":
+                u, clipped = self._limit(u)
+                n_clipped += clipped
+            U[i] = u
             Z[i + 1] = self._A @ Z[i] + self._BM @ U[i] + self._Bc
-        self.last_plan_info = LQRPlan(u=U, z=Z, y_pred=Z @ self._C.T, n_clipped=n_clipped)
+        unclipped = U.copy() if clip == "deploy" else None
+        if clip == "deploy" and self.input_map is not None:
+            bounded = self.input_map.project(U)
+            n_clipped = int(np.any(bounded != U, axis=1).sum())
+            U = bounded
+            for i in range(steps):  # the model's prediction for the commands sent
+                Z[i + 1] = self._A @ Z[i] + self._BM @ U[i] + self._Bc
+        self.last_plan_info = LQRPlan(u=U, z=Z, y_pred=Z @ self._C.T, n_clipped=n_clipped, u_unclipped=unclipped)
         self._record(start, z - z_ref, n_clipped)
         return U.copy()
 
