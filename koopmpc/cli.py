@@ -110,6 +110,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         config.workers = args.workers
     summary = run_reproduction(config, args.out, executor=args.executor, scheduler=args.scheduler)
     print(f"wrote {args.out / 'report.md'} and {args.out / 'summary.json'} in {summary['runtime_s']:.0f} s")
+    if args.export_docs is not None:
+        from koopmpc.reproduce import export_report
+
+        command = "koopmpc reproduce" + (" --quick" if args.quick else "") + f" --seed {args.seed} --out {args.out}"
+        command += f" --export-docs {args.export_docs}"
+        print(f"wrote {export_report(args.out, args.export_docs, command=command)}")
     return 0
 
 
@@ -169,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-mm", type=float, default=None, help="marker noise std in mm (default 0.1)")
     p.add_argument("--workers", type=int, default=None, help="processes for the sweeps (default: all cores)")
     p.add_argument("--executor", choices=["process", "sequential", "dask"], default="process")
+    p.add_argument("--export-docs", type=Path, default=None, metavar="DOCS_DIR",
+                   help="also copy the report and figures into DOCS_DIR/reproduction.md (the docs page)")
     p.add_argument("--scheduler", default=None,
                    help="Dask scheduler address, e.g. tcp://host:8786 (without one, --executor dask "
                    "starts a local cluster)")

@@ -377,3 +377,27 @@ def run_reproduction(
     )
     (out / "report.md").write_text(header + "\n" + "\n".join(ctx.report))
     return ctx.summary
+
+
+def export_report(out: str | Path, docs_dir: str | Path, *, command: str) -> Path:
+    """Copy a run's ``report.md`` and figures into the documentation as ``reproduction.md``.
+
+    Images go to ``docs_dir/img/reproduction/`` and the links are rewritten; the page starts
+    with the command that produced it.
+    """
+    import re
+    import shutil
+
+    out, docs_dir = Path(out), Path(docs_dir)
+    img = docs_dir / "img" / "reproduction"
+    img.mkdir(parents=True, exist_ok=True)
+    for png in out.glob("*.png"):
+        shutil.copy2(png, img / png.name)
+    text = (out / "report.md").read_text()
+    text = re.sub(r"\]\(([^)/]+\.png)\)", r"](img/reproduction/\1)", text)
+    lines = text.splitlines()
+    lines.insert(1, f"\nThis page was written by `{command}` (the run's own `report.md`, figures copied "
+                    "beside it); run the same command to regenerate it.\n")
+    page = docs_dir / "reproduction.md"
+    page.write_text("\n".join(lines) + "\n")
+    return page
