@@ -12,11 +12,14 @@ from hypothesis import strategies as st
 
 from koopmpc import KoopmanModel
 from koopmpc.control import LQR, MPC, InputMap, steady_state_target
-from koopmpc.riccati import solve_dare
 from koopmpc.control.mpc import MPCPlan
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.riccati import solve_dare
 
 BACKENDS = ["daqp", "osqp", "clarabel", "cvxpy"]
+
+# the random test poses are generally not steady states of the models (the MPC itself does not warn)
+pytestmark = pytest.mark.filterwarnings("ignore:the model cannot hold y_ref exactly")
 
 
 # ---------------------------------------------------------------------------- test systems
@@ -197,12 +200,12 @@ def constrained_case():
 ACCURACY = {"daqp": 1e-7, "osqp": 1e-3, "clarabel": 1e-5, "cvxpy": 1e-5}
 
 
-@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
-@pytest.mark.parametrize("solver", BACKENDS)
+@pytest.mark.parametrize(
+    ("solver", "formulation"),
+    [(s, "condensed") for s in BACKENDS] + [(s, "sparse") for s in BACKENDS if s != "daqp"],
+)
 def test_binding_bounds_and_rate_limits_match_high_accuracy_qp(constrained_case, solver, formulation):
     c = constrained_case
-    if solver == "daqp" and formulation == "sparse":
-        pytest.skip("DAQP is dense")
     im = InputMap.box(c["lower"], c["upper"])
     mpc = MPC(c["model"], c["N"], c["Q"], c["R"], S=c["S"], du_max=c["du_max"], input_map=im,
               solver=solver, formulation=formulation)  # fmt: skip
@@ -344,19 +347,49 @@ def test_plan_predicts_the_model_and_step_applies_its_first_move():
     assert mpc.u_prev is None
 
 
+def test_setting_u_prev_keeps_the_warm_start_and_moves_the_rate_limit():
+    model = random_model(4, 2, 2, seed=52)
+    im = InputMap.box(-np.ones(2), np.ones(2))
+    mpc = MPC(model, 8, 1.0, 0.01, input_map=im, du_max=0.1)
+    z0, y_ref = np.ones(4), np.array([5.0, -5.0])
+    mpc.step(z0, y_ref)
+    x_before = mpc._x_prev
+    mpc.u_prev = np.array([0.5, -0.5])  # the plant applied something else
+    assert mpc._x_prev is x_before
+    u = mpc.step(z0, y_ref)
+    assert np.all(np.abs(u - np.array([0.5, -0.5])) <= 0.1 + 1e-12)
+    with pytest.raises(KoopmpcError, match="u_prev"):
+        mpc.u_prev = np.array([1.5, 0.0])
+
+
 def test_warm_start_does_not_change_the_answer():
     model = random_model(6, 2, 3, seed=61)
     im = InputMap.box(-0.5 * np.ones(2), 0.5 * np.ones(2))
     rng = np.random.default_rng(62)
     y_ref = 3 * rng.normal(size=3)
-    for solver in ("daqp", "osqp"):
-        warm = MPC(model, 12, 1.0, 0.01, S=0.1, du_max=0.2, input_map=im, solver=solver, warm_start=True)
+    # DAQP keeps its working set, or (shift_after=-1) always takes it from the shifted duals
+    for solver, options in (("daqp", {}), ("daqp", {"shift_after": -1}), ("osqp", {})):
+        warm = MPC(model, 12, 1.0, 0.01, S=0.1, du_max=0.2, input_map=im, solver=solver, solver_options=options)
         cold = MPC(model, 12, 1.0, 0.01, S=0.1, du_max=0.2, input_map=im, solver=solver, warm_start=False)
         z = rng.normal(size=6)
         for _ in range(15):
             u = warm.step(z, y_ref)
             np.testing.assert_allclose(u, cold.step(z, y_ref), atol=1e-9 if solver == "daqp" else 1e-3)
             z = model.step(z, u)
+
+
+def test_backend_objects_are_accepted_and_copied_for_the_first_move(constrained_case):
+    from koopmpc.control.qp import DAQPSolver, OSQPSolver
+
+    c = constrained_case
+    im = InputMap.box(c["lower"], c["upper"])
+    for backend in (DAQPSolver(primal_tol=1e-10), OSQPSolver(eps_abs=1e-9, eps_rel=1e-9, polishing=True)):
+        mpc = MPC(c["model"], c["N"], c["Q"], c["R"], S=c["S"], du_max=c["du_max"], input_map=im, solver=backend)
+        assert mpc.backend is backend
+        mpc.step(c["z0"], c["y_ref"])  # no u_prev yet: a copy of the backend solves the other QP
+        assert mpc._free[1] is not backend and type(mpc._free[1]) is type(backend)
+        mpc.reset(u_prev=c["u_prev"])
+        np.testing.assert_allclose(mpc.step(c["z0"], c["y_ref"]), c["truth"][0], atol=1e-6)
 
 
 # ---------------------------------------------------------------------------- invariants

@@ -96,6 +96,22 @@ def test_daqp_warm_working_set_needs_fewer_iterations_and_gives_the_same_answer(
     np.testing.assert_allclose(x_warm, x_ref, atol=1e-10)
 
 
+def test_daqp_working_set_from_a_shifted_dual_guess_gives_the_same_answer():
+    H, A, l, u, q = random_qp(10, nv=30, n_rows=8, equality=True)
+    guessing, plain = DAQPSolver(shift_after=-1), DAQPSolver()
+    guessing.setup(H, A, l, u)
+    plain.setup(H, A, l, u)
+    assert guessing.wants_warm_guess
+    x, info = guessing.solve(20 * q)
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        q_k = 20 * q + rng.normal(size=q.size)
+        guess = (x, np.roll(info.dual, 1))  # any sign pattern is a valid start
+        x, info = guessing.solve(q_k, warm_start=guess)
+        assert info.success
+        np.testing.assert_allclose(x, plain.solve(q_k)[0], atol=1e-9)
+
+
 def test_dual_signs_are_positive_at_upper_bounds_for_daqp_and_osqp():
     H = np.eye(2)
     l, u = np.array([-1.0, -1.0]), np.array([1.0, 1.0])

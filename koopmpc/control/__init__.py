@@ -7,8 +7,8 @@ nor dask.
 """
 
 from koopmpc.control.input_map import InputMap
-from koopmpc.control.lqr import LQR
-from koopmpc.control.mpc import MPC
+from koopmpc.control.lqr import LQR, LQRPlan, LQRStatus
+from koopmpc.control.mpc import MPC, MPCPlan, MPCStatus
 from koopmpc.control.steady_state import (
     SteadyState,
     SteadyStateSolver,
@@ -20,6 +20,10 @@ __all__ = [
     "LQR",
     "MPC",
     "InputMap",
+    "LQRPlan",
+    "LQRStatus",
+    "MPCPlan",
+    "MPCStatus",
     "SteadyState",
     "SteadyStateSolver",
     "natural_z_ref",

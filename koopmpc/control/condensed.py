@@ -167,8 +167,27 @@ class ParametricQP:
         """Whether the bounds never change from step to step."""
         return self.z_matrix is None and not self.d_rows.size and self.first_move_box is None
 
+    def __post_init__(self) -> None:
+        self.static_bounds = self.bounds_static  # looked up every step
+        # dense case: one matrix-vector product [q_z q_y q_u] @ [z; y_t; u_prev] per step
+        self._stacked = None
+        if not sp.issparse(self.q_z):
+            parts = [self.q_z, self.q_y] + ([self.q_u] if self.q_u is not None else [])
+            self._stacked = np.ascontiguousarray(np.hstack(parts))
+            self._theta = np.zeros(self._stacked.shape[1])
+            self._n, self._p = self.q_z.shape[1], self.q_y.shape[1]
+
     def linear_term(self, z: np.ndarray, y_t: np.ndarray, u_prev: np.ndarray | None) -> np.ndarray:
-        """``q`` for the step data (scaled units)."""
+        """``q = q_z z + q_y y_t + q_u u_prev + q_0`` for the step data (scaled units)."""
+        if self._stacked is not None:
+            theta, n, p = self._theta, self._n, self._p
+            theta[:n] = z
+            theta[n : n + p] = y_t
+            if self.q_u is not None:
+                theta[n + p :] = 0.0 if u_prev is None else u_prev
+            q = self._stacked @ theta
+            q += self.q_0
+            return q
         q = self.q_z @ z
         q += self.q_y @ y_t
         q += self.q_0

@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -32,6 +33,7 @@ from koopmpc.control.input_map import InputMap
 from koopmpc.control.qp import QPInfo, QPSolver, make_solver
 from koopmpc.control.steady_state import SteadyStateSolver, _model_matrices
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.riccati import solve_dare
 
 __all__ = ["MPC", "MPCPlan", "MPCStatus"]
 
@@ -185,7 +187,7 @@ class MPC:
     >>> model = SimpleNamespace(A=np.array([[0.9]]), B=np.array([[0.1]]), C=np.array([[1.0]]))
     >>> mpc = MPC(model, 10, Q=1.0, R=0.01, input_map=InputMap.box([-1.0], [1.0]))
     >>> u = mpc.step(np.array([0.0]), np.array([5.0]))
-    >>> float(u[0]), mpc.status.success
+    >>> round(float(u[0]), 6), mpc.status.success
     (1.0, True)
     """
 
@@ -259,9 +261,13 @@ class MPC:
             if solver.lower() == "daqp" and formulation == "sparse":
                 raise KoopmpcError("solver 'daqp' is dense: use formulation='condensed' with it")
             self._make_backend = lambda: make_solver(solver, **options)
-        else:
-            template = copy.deepcopy(make_solver(solver))
-            self._make_backend = lambda: copy.deepcopy(template)
+        else:  # a user's backend object: the QP without u_{-1} gets a fresh copy of it
+            make_solver(solver)  # checks the interface
+            try:
+                template = copy.deepcopy(solver)
+                self._make_backend = lambda: copy.deepcopy(template)
+            except Exception:  # e.g. a backend that holds an already set-up C workspace
+                self._make_backend = type(solver)
         self.backend = self._setup_backend(self._make_backend() if isinstance(solver, str) else solver, self.qp)
         self._free: tuple[ParametricQP, QPSolver] | None = None  # QP without u_{-1}, built on first use
         self._extra_constraints: list[Any] = []
@@ -319,8 +325,6 @@ class MPC:
         if isinstance(terminal_cost, str):
             if terminal_cost != "lqr":
                 raise KoopmpcError(f"terminal_cost must be None, 'lqr' or an (n, n) matrix, got {terminal_cost!r}")
-            from koopmpc.control.lqr import solve_dare
-
             R = weight_matrix(self.R, self.n_inputs, "R", definite=True)  # the Riccati needs R > 0
             Qz = C.T @ self.Q @ C
             P, _ = solve_dare(A, Bu, Qz, R)
@@ -350,16 +354,16 @@ class MPC:
         return u_ref0, K_u, (base.z_ref if with_state else None), K_z
 
     @staticmethod
-    def _check_hessian(qp: ParametricQP) -> None:
+    def _check_hessian(qp: ParametricQP, warn: bool = True) -> None:
         if qp.formulation != "condensed":
             return
         try:
             np.linalg.cholesky(qp.H)
         except np.linalg.LinAlgError:
-            import warnings
-
             ridge = 1e-9 * float(np.mean(np.diag(qp.H)) or 1.0)
             qp.H[np.diag_indices_from(qp.H)] += ridge
+            if not warn:
+                return
             warnings.warn(
                 f"the MPC Hessian is singular (R = 0 and S = 0?); added a ridge {ridge:.3g} to solve it",
                 NumericalWarning,
@@ -441,7 +445,7 @@ class MPC:
             return self.qp, self.backend
         if self._free is None:  # u_{-1} unknown: no rate term on the first move
             qp = self._build(self._data, first_move_free=True)
-            self._check_hessian(qp)
+            self._check_hessian(qp, warn=False)  # said once at construction
             self._free = (qp, self._setup_backend(self._make_backend(), qp))
         return self._free
 
@@ -454,14 +458,14 @@ class MPC:
         u_prev = self._u_prev
         q = qp.linear_term(zz, y_t, u_prev)
         lo = hi = None
-        if not qp.bounds_static:
+        if not qp.static_bounds:
             lo, hi = qp.bounds(zz, d, u_prev)
         if self._z_parameter is not None and "z" in getattr(backend, "parameters", {}):
             backend.parameters["z"].value = zz  # cvxpy: user constraints on the predicted outputs
         warm = None
         if self.warm_start and self._x_prev is not None and self._x_prev.size == qp.n_variables:
-            if backend.name == "daqp":
-                warm = (None, None)  # DAQP reuses its own working set
+            if not getattr(backend, "wants_warm_guess", True):
+                warm = (None, None)  # DAQP keeps its own working set: no guess to compute
             else:
                 dual = None
                 if self._dual_prev is not None and self._dual_prev.size == qp.dual_shift.size:

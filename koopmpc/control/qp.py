@@ -14,12 +14,16 @@ and the controller decides what to do.
 
 Backends
 --------
-``"daqp"``      dual active-set method on the dense Hessian (Arnström et al.); keeps its working
-                set between solves, which is the warm start that matters for MPC. Exact.
-``"osqp"``      ADMM with solution polishing; warm-started from a primal/dual guess. Sparse.
-``"clarabel"``  interior-point method; no warm start, high accuracy. Sparse.
+``"daqp"``      dual active-set method on the dense Hessian; exact (it solves the KKT system of
+                the optimal active set) and keeps its working set between solves, the warm start
+                that matters for MPC. The MPC's default for the condensed formulation.
+``"osqp"``      ADMM on sparse data, accurate to its tolerances (1e-6 here); warm-started from a
+                primal/dual guess. The MPC's default for the sparse formulation.
+``"clarabel"``  interior-point method on sparse data; no warm start, high accuracy (1e-9 here).
 ``"cvxpy"``     a DPP-parametrised cvxpy problem solved by any cvxpy solver (Clarabel by default):
                 slow, but its ``problem`` and ``x`` are exposed so users can add constraints.
+
+Measured per-step times are in ``benchmarks/bench_mpc.py``.
 """
 
 from __future__ import annotations
@@ -114,6 +118,19 @@ def _sparse(M: Any) -> sp.csc_matrix:
     return sp.csc_matrix(M) if not sp.issparse(M) else M.tocsc()
 
 
+def _sparse_problem(H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray, fmt: str) -> tuple[Any, Any, Any, int, int]:
+    """``(H, triu(H), [I; A_ineq], nv, n_rows)`` as sparse matrices (the stacked rows in format ``fmt``)."""
+    Hs = _sparse(H)
+    nv, n_rows = _check_setup(Hs, A_ineq, l, u)
+    blocks = [sp.identity(nv, format="csc")] + ([_sparse(A_ineq)] if n_rows else [])
+    return Hs, sp.triu(Hs, format="csc"), sp.vstack(blocks, format=fmt), nv, n_rows
+
+
+def _updated_bounds(l_old, u_old, l, u) -> tuple[np.ndarray, np.ndarray]:
+    """The new bounds where given (``None`` keeps the old ones), as private float copies."""
+    return (l_old if l is None else np.array(l, float)), (u_old if u is None else np.array(u, float))
+
+
 def _objective(H: Any, q: np.ndarray, x: np.ndarray) -> float:
     return float(0.5 * x @ (H @ x) + q @ x)
 
@@ -142,28 +159,45 @@ class DAQPSolver:
     Parameters
     ----------
     primal_tol : float
-        Primal feasibility tolerance (DAQP default 1e-6; the controller projects the first move
-        exactly anyway).
+        Primal feasibility tolerance (DAQP's default is 1e-6; the controller projects the first
+        move exactly anyway).
+    shift_after : int, optional
+        Iteration count above which the next warm start uses the caller's dual guess
+        (``None``: never, the default; see Notes).
     **settings
-        Further DAQP settings (``iter_limit``, ``time_limit``, ``dual_tol``, ...).
+        Further DAQP settings (``dual_tol``, ``eps_prox``, ...; ``iter_limit`` and ``time_limit``
+        come from :meth:`set_limits`).
 
     Notes
     -----
     The fastest repeated-solve path of DAQP's Python interface is one ``daqp.Model``: ``setup``
     factors ``H`` once; per step ``update(f=...)`` (and ``bupper``/``blower`` only when they
     changed) and ``solve()``. The model keeps the working set of the previous solve, so a slowly
-    changing MPC problem is solved in a few active-set iterations. Setting a shifted working set
-    through ``update(sense=...)`` refactors it and was measured slower than this native reuse.
+    changing MPC problem is solved in a few active-set iterations. Setting a working set through
+    ``update(sense=...)`` refactors it, which costs more than a few iterations (measured at the
+    arm's n = 495, N = 30: 3 iterations, ~43 us per step kept vs ~140 us shifted) but less than
+    many: on a reduced model whose active set moves with the horizon (34 iterations per step kept
+    vs 11 shifted) the shifted working set saves a third of the step time, and with rate limits
+    at n = 495 a shifted guess made things worse (5 iterations per step kept, 59 with a guess
+    after every solve of more than 8 iterations). So by default the working set is kept; with
+    ``shift_after=k`` it is taken from the caller's shifted dual guess after a solve that needed
+    more than ``k`` iterations (:attr:`wants_warm_guess`).
     """
 
     name = "daqp"
 
-    def __init__(self, primal_tol: float = 1e-9, **settings: Any) -> None:
-        import daqp
+    def __init__(self, primal_tol: float = 1e-9, shift_after: int | None = None, **settings: Any) -> None:
+        import daqp  # noqa: F401  (fail early when missing; instances hold no module, so they deep-copy)
 
-        self._daqp = daqp
         self._settings = {"primal_tol": float(primal_tol), **settings}
+        self.shift_after = None if shift_after is None else int(shift_after)
         self._model: Any = None
+        self._last_iterations = 0
+
+    @property
+    def wants_warm_guess(self) -> bool:
+        """Whether the next solve would use a ``(x, dual)`` guess (else its own working set)."""
+        return self.shift_after is not None and self._last_iterations > self.shift_after
 
     def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
         H = _dense(H)
@@ -173,7 +207,9 @@ class DAQPSolver:
         self._m = nv + n_rows
         self._cold_sense = np.zeros(self._m, dtype=np.intc)
         self._cold_sense[np.asarray(l) == np.asarray(u)] = 5  # DAQP: ACTIVE + IMMUTABLE = equality
-        self._model = self._daqp.Model()
+        import daqp
+
+        self._model = daqp.Model()
         flag, _ = self._model.setup(H, np.zeros(nv), A, self._clip(u), self._clip(l), self._cold_sense.copy())
         if flag < 0:
             raise KoopmpcError(f"DAQP could not set up the QP (exit flag {flag}); is H positive definite?")
@@ -194,17 +230,30 @@ class DAQPSolver:
         t0 = time.perf_counter()
         model = self._model
         cold = warm_start is None or self._needs_cold
-        if l is None and u is None and not cold:
+        sense = self._cold_sense if cold else None
+        if not cold and warm_start[1] is not None and self.wants_warm_guess:
+            # working set from the guess's signs: positive dual = active upper, negative = lower (DAQP_LOWER)
+            dual = warm_start[1]
+            sense = self._cold_sense.copy()
+            free = sense == 0
+            sense[free & (dual > 0)] = 1
+            sense[free & (dual < 0)] = 3
+        if l is None and u is None and sense is None:
             model.update(f=q)  # the common MPC step: only the linear term changes
         else:
             model.update(
                 f=q,
                 bupper=None if u is None else self._clip(u),
                 blower=None if l is None else self._clip(l),
-                sense=self._cold_sense if cold else None,
+                sense=sense,
             )
         x, fval, flag, info = model.solve()
+        if flag < 0 and sense is not None and sense is not self._cold_sense and flag not in (-4, -7):
+            # a guessed working set DAQP cannot start from (e.g. dependent rows): once more, cold
+            model.update(sense=self._cold_sense)
+            x, fval, flag, info = model.solve()
         elapsed = time.perf_counter() - t0
+        self._last_iterations = info["iterations"]
         if flag == 1:
             self._needs_cold = False
             return x, QPInfo("solved", True, info["iterations"], elapsed, fval, info["lam"])
@@ -235,17 +284,19 @@ class OSQPSolver:
     eps_abs, eps_rel : float
         Convergence tolerances.
     polishing : bool
-        Polish the ADMM solution on the detected active set (makes it exact when it succeeds).
+        Polish the ADMM solution on the detected active set (exact when it succeeds). Off by
+        default: OSQP 1.x prints "Polishing not needed" to the C-level stdout, ignoring
+        ``verbose=False``, on every solve without an active constraint, which would flood a
+        control loop's output.
     **settings
         Further OSQP settings.
     """
 
     name = "osqp"
 
-    def __init__(self, eps_abs: float = 1e-6, eps_rel: float = 1e-6, polishing: bool = True, **settings: Any) -> None:
-        import osqp
+    def __init__(self, eps_abs: float = 1e-6, eps_rel: float = 1e-6, polishing: bool = False, **settings: Any) -> None:
+        import osqp  # noqa: F401
 
-        self._osqp = osqp
         self._settings = {
             "eps_abs": float(eps_abs),
             "eps_rel": float(eps_rel),
@@ -258,16 +309,11 @@ class OSQPSolver:
         self._solver: Any = None
 
     def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
-        Hs = _sparse(H)
-        nv, n_rows = _check_setup(Hs, A_ineq, l, u)
-        blocks = [sp.identity(nv, format="csc")]
-        if n_rows:
-            blocks.append(_sparse(A_ineq))
-        self._A = sp.vstack(blocks, format="csc")
-        self._P = sp.triu(Hs, format="csc")
-        self._H = Hs
+        self._H, self._P, self._A, nv, n_rows = _sparse_problem(H, A_ineq, l, u, "csc")
         self._nv, self._m = nv, nv + n_rows
-        self._solver = self._osqp.OSQP()
+        import osqp
+
+        self._solver = osqp.OSQP()
         self._solver.setup(self._P, np.zeros(nv), self._A, np.asarray(l, float), np.asarray(u, float), **self._settings)
 
     def set_limits(self, *, max_iter: int | None, time_limit: float | None) -> None:
@@ -306,9 +352,8 @@ class ClarabelSolver:
     name = "clarabel"
 
     def __init__(self, tol: float = 1e-9, **settings: Any) -> None:
-        import clarabel
+        import clarabel  # noqa: F401
 
-        self._clarabel = clarabel
         self._settings = {
             "tol_gap_abs": tol,
             "tol_gap_rel": tol,
@@ -320,15 +365,7 @@ class ClarabelSolver:
         self._solver: Any = None
 
     def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
-        Hs = _sparse(H)
-        nv, n_rows = _check_setup(Hs, A_ineq, l, u)
-        blocks = [sp.identity(nv, format="csc")]
-        if n_rows:
-            blocks.append(_sparse(A_ineq))
-        self._A_all = sp.vstack(blocks, format="csr")
-        self._P = sp.triu(Hs, format="csc")
-        self._H = Hs
-        self._nv = nv
+        self._H, self._P, self._A_all, self._nv, _ = _sparse_problem(H, A_ineq, l, u, "csr")
         self._l, self._u = np.asarray(l, float).copy(), np.asarray(u, float).copy()
         self._pattern: tuple | None = None
         self._solver = None
@@ -339,6 +376,8 @@ class ClarabelSolver:
         self._solver = None  # rebuilt with the new settings
 
     def _build(self, q: np.ndarray) -> np.ndarray:
+        import clarabel
+
         l, u = self._l, self._u
         eq = np.flatnonzero(l == u)
         up = np.flatnonzero(np.isfinite(u) & (u < _INF) & (l != u))
@@ -351,22 +390,19 @@ class ClarabelSolver:
         A = sp.vstack([self._A_all[eq], self._A_all[up], -self._A_all[lo]], format="csc")
         cones = []
         if eq.size:
-            cones.append(self._clarabel.ZeroConeT(eq.size))
+            cones.append(clarabel.ZeroConeT(eq.size))
         if up.size + lo.size:
-            cones.append(self._clarabel.NonnegativeConeT(up.size + lo.size))
-        settings = self._clarabel.DefaultSettings()
+            cones.append(clarabel.NonnegativeConeT(up.size + lo.size))
+        settings = clarabel.DefaultSettings()
         for key, value in self._settings.items():
             setattr(settings, key, value)
-        self._solver = self._clarabel.DefaultSolver(self._P, q, A, b, cones, settings)
+        self._solver = clarabel.DefaultSolver(self._P, q, A, b, cones, settings)
         self._pattern = pattern
         return b
 
     def solve(self, q, l=None, u=None, warm_start=None):
         t0 = time.perf_counter()
-        if l is not None:
-            self._l = np.asarray(l, float).copy()
-        if u is not None:
-            self._u = np.asarray(u, float).copy()
+        self._l, self._u = _updated_bounds(self._l, self._u, l, u)
         self._build(np.asarray(q, float))
         res = self._solver.solve()
         elapsed = time.perf_counter() - t0
@@ -403,7 +439,7 @@ class CvxpySolver:
     def __init__(self, cvxpy_solver: str = "CLARABEL", **solver_options: Any) -> None:
         from koopmpc.errors import require
 
-        self._cp = require("cvxpy", "core", "the cvxpy MPC backend")
+        require("cvxpy", "core", "the cvxpy MPC backend")
         self.cvxpy_solver = str(cvxpy_solver).upper()
         self._options = dict(solver_options)
         self.parameters: dict[str, Any] = {}
@@ -413,17 +449,18 @@ class CvxpySolver:
     def add_parameter(self, name: str, shape: tuple[int, ...]) -> Any:
         """Create (or return) a named cvxpy Parameter that constraints added later may use."""
         if name not in self.parameters:
-            self.parameters[name] = self._cp.Parameter(shape, name=name)
+            import cvxpy as cp
+
+            self.parameters[name] = cp.Parameter(shape, name=name)
         return self.parameters[name]
 
     def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
-        cp = self._cp
+        import cvxpy as cp
+
         nv, n_rows = _check_setup(H, A_ineq, l, u)
         self._nv = nv
         if sp.issparse(H):
-            self._H = H.tocsc()
-            blocks = [sp.identity(nv, format="csr")] + ([_sparse(A_ineq)] if n_rows else [])
-            self._A_all = sp.vstack(blocks, format="csr")
+            self._H, _, self._A_all, _, _ = _sparse_problem(H, A_ineq, l, u, "csr")
         else:
             self._H = _dense(H)
             self._A_all = np.vstack([np.eye(nv), _dense(A_ineq) if n_rows else np.zeros((0, nv))])
@@ -439,7 +476,8 @@ class CvxpySolver:
             self._options["time_limit"] = float(time_limit)
 
     def _build(self) -> None:
-        cp = self._cp
+        import cvxpy as cp
+
         l, u = self._l, self._u
         up = np.flatnonzero(np.isfinite(u) & (u < _INF))
         lo = np.flatnonzero(np.isfinite(l) & (l > -_INF))
@@ -463,14 +501,13 @@ class CvxpySolver:
     def add_constraints(self, constraints: list[Any]) -> None:
         """Add cvxpy constraints (in :attr:`x` and :attr:`parameters`) to every later solve."""
         self._extra.extend(constraints)
-        self.problem = self._cp.Problem(self.problem.objective, self._base_constraints + self._extra)
+        import cvxpy as cp
+
+        self.problem = cp.Problem(self.problem.objective, self._base_constraints + self._extra)
 
     def solve(self, q, l=None, u=None, warm_start=None):
         t0 = time.perf_counter()
-        if l is not None:
-            self._l = np.asarray(l, float).copy()
-        if u is not None:
-            self._u = np.asarray(u, float).copy()
+        self._l, self._u = _updated_bounds(self._l, self._u, l, u)
         up = np.flatnonzero(np.isfinite(self._u) & (self._u < _INF))
         lo = np.flatnonzero(np.isfinite(self._l) & (self._l > -_INF))
         if (up.tobytes(), lo.tobytes()) != self._pattern:
