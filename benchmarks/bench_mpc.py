@@ -377,7 +377,27 @@ def run_case(case: str, model, N: int, steps: int, slow_steps: int, du_max=None,
         r["size"], r["case"] = case, f"{case}: {r['method']}"  # one unique label per row
         r["ratio"] = r["median_us"] / default
         r["reference_status"] = ",".join(sorted(set(ref_status)))
+    if case == "n=495 N=30":
+        _mark_targets(rows)
     return rows
+
+
+# the issue's targets at the paper's size, read off the same run: (method, target ratio)
+_TARGETS = (
+    ("user: cvxpy condensed (DPP)", 40.0),  # default at least 40x faster than condensed cvxpy
+    ("user: OSQP direct (eps 1e-5, polish)", 3.0),  # and 3x faster than OSQP called directly
+    ("unconstrained gain (floor)", 0.2),  # and within 5x of the unconstrained floor
+)
+
+
+def _mark_targets(rows: list[dict]) -> None:
+    """Add ``target_ratio`` / ``meets_target`` to the rows the targets speak of."""
+    for r in rows:
+        for method, target in _TARGETS:
+            if r["method"] == method:
+                r["target_ratio"] = target
+                # ratio = method time / default time: the floor must be at least 1/5 of it
+                r["meets_target"] = bool(r["ratio"] >= target)
 
 
 def quick_states_skip(n: int, N: int) -> bool:
