@@ -166,7 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--target-u", type=float, nargs=3, default=[0.7, 0.45, 0.35],
                    help="target pose given as the steady state of these inlet duty cycles")
     p.add_argument("--seconds", type=float, default=20.0)
-    p.add_argument("--modes", type=int, default=None, help="reduce the model to this many modes first")
+    p.add_argument("--modes", type=int, default=None, help="reduce the model to this many modes first (needs --data)")
+    p.add_argument("--data", type=Path, default=None,
+                   help="training data (.npz): mode power for --modes, noise levels for the Kalman filter")
     _add_common(p)
     p.set_defaults(func=cmd_control)
 

@@ -1,0 +1,68 @@
+"""``koopmpc control``: drive the simulated arm to a pose with a saved model.
+
+The target is the steady pose of the noise-free arm under a chosen inlet command (the
+prototype trials of ``PLANT.md`` use ``u = (0.7, 0.45, 0.35)``). ``--controller lqr`` plays the
+paper's open-loop LQR plan; ``--controller mpc`` closes the loop with MPC and the lifted Kalman
+filter (noisy markers, 10% of readings lost).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import numpy as np
+
+from koopmpc._json import to_jsonable
+from koopmpc.data import Dataset
+from koopmpc.errors import KoopmpcError
+from koopmpc.model import KoopmanModel
+
+
+def target_pose(u: Any, *, seed: int = 0, settle_s: float = 10.0) -> np.ndarray:
+    """Marker vector (45,) in mm of the noise-free arm settled under inlet command ``u`` (3,)."""
+    from koopmpc.datasets import settled_pose
+    from koopmpc.plants import HelicalArm
+
+    u = np.asarray(u, dtype=float)
+    if u.shape != (3,) or not np.all((u >= 0.3) & (u <= 0.85)):
+        raise KoopmpcError(f"target-u must be three duty cycles in [0.3, 0.85], got {u.tolist()}")
+    return settled_pose(HelicalArm(seed=seed, marker_noise_mm=0.0), u, settle_s=settle_s).markers_mm.reshape(-1)
+
+
+def run_control_command(args: argparse.Namespace) -> int:
+    """Run the ``control`` subcommand (see :func:`koopmpc.cli.build_parser`)."""
+    from koopmpc.plotting.control import plot_control_run
+
+    model = KoopmanModel.load(args.model)
+    if args.modes is not None:
+        if args.data is None:
+            raise KoopmpcError("--modes needs --data (the training data that weighs the modes' power)")
+        from koopmpc.spectral import reduce
+
+        model = reduce(model, args.modes, Dataset.load(args.data))
+    y_ref = target_pose(args.target_u, seed=args.seed)
+    args.out.mkdir(parents=True, exist_ok=True)
+    if args.controller == "lqr":
+        from koopmpc.experiments.poses import ArmFactory, run_lqr_pose
+
+        run = run_lqr_pose(model, ArmFactory(seed=args.seed, marker_noise_mm=0.1), y_ref, seconds=args.seconds)
+        summary = {"controller": "open-loop LQR", "steady_state_error_mm": run.steady_state_error_mm,
+                   "start_error_mm": run.start_error_mm, "clipped_steps": run.n_clipped,
+                   "bound_violations": run.bound_violations}
+    else:
+        from koopmpc.experiments.closed_loop import ArmSpec, run_pose_closed_loop
+
+        noise = Dataset.load(args.data) if args.data is not None else None
+        run = run_pose_closed_loop(model, ArmSpec(seed=args.seed), y_ref, args.seconds, noise=noise)
+        summary = {"controller": "closed-loop MPC + lifted Kalman filter",
+                   "steady_state_error_mm": run.steady_state_error_mm, "rms_error_mm": run.rms_error_mm,
+                   "start_error_mm": run.start_error_mm, "bound_violations": run.bound_violations,
+                   "solver_fallbacks": run.n_fallbacks}
+    summary.update(model=str(model), target_u=list(args.target_u), seconds=args.seconds)
+    fig = plot_control_run(run, args.out / f"control_{args.controller}.png", y_ref)
+    (args.out / f"control_{args.controller}.json").write_text(json.dumps(to_jsonable(summary), indent=2))
+    print(json.dumps(to_jsonable(summary), indent=2))
+    print(f"wrote {fig}")
+    return 0
