@@ -10,6 +10,7 @@ nav:
   - Theory in brief: theory.md
   - Your own robot's data: own-data.md
   - Reproduction results: reproduction.md
+  - Closed-loop control: closed_loop.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Data and observables: api/data.md

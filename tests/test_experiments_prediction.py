@@ -2,8 +2,8 @@
 
 import numpy as np
 import pytest
-
 from conftest import simulate_lti, stable_matrix
+
 from koopmpc import Dataset, Delays, fit_hdmd
 from koopmpc.experiments.observables_study import (
     add_marker_noise,
