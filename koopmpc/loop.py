@@ -316,6 +316,11 @@ def run_closed_loop(
     io = _InputPath(input_map, int(np.asarray(model.B).shape[1]), u0)
     kind = getattr(estimator, "disturbance_model", None)
 
+    reset = getattr(controller, "reset", None)
+    if callable(reset) and "u_prev" in inspect.signature(reset).parameters:
+        # the controller learns the input applied before the loop (MPC: its rate penalty and
+        # limits apply from the first move, and no second QP is built during the loop)
+        reset(u_prev=io.u0)
     y0 = _measurement(plant.reset(), "plant.reset()")
     p = y0.shape[0]
     ref_rows = _reference(y_ref, steps, p, dt)

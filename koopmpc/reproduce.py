@@ -186,10 +186,22 @@ def _step_study(ctx: _Context) -> None:
                                      sample_counts=largest, executor=ctx.executor, label=str(nz))
         rows.extend(part.rows)
     f_noise = plot_noise_sweep(rows, ctx.out / "noise_sweep.png")
+    # the arm without imperfections (no valve play, constant supply, no creep), noise-free markers
+    from koopmpc.datasets import paper_dataset
+    from koopmpc.plants import ArmParameters
+
+    clean_arm = paper_dataset(duration_s=c.duration_s, marker_noise_mm=0.0, seed=c.seed,
+                              params=ArmParameters.clean(), progress=True)
+    tr_clean, ve_clean = clean_arm.split(0.5, per_episode=True)
+    clean_rows = run_observables_study(tr_clean, ve_clean, delays=c.sweep_delays, monomial_orders=c.sweep_monomials,
+                                       sample_counts=largest, executor=ctx.executor, label="clean arm").rows
     sweep: dict[str, Any] = {}
     for r in rows:
         sweep.setdefault(r["label"], {})[f"{r['family']}_{r['size']}"] = {"rms": r["rms"], "aggregate": r["aggregate"]}
     ctx.summary["noise_sweep"] = sweep
+    ctx.summary["clean_arm_noise_free"] = {
+        f"{r['family']}_{r['size']}": {"rms": r["rms"], "aggregate": r["aggregate"]} for r in clean_rows
+    }
 
     d, m = ctx.summary["one_step_error"]["delays"], ctx.summary["one_step_error"]["monomials"]
     dr, mr = ctx.summary["one_step_error_robust"]["delays"], ctx.summary["one_step_error_robust"]["monomials"]
@@ -202,6 +214,10 @@ def _step_study(ctx: _Context) -> None:
         sweep_lines.append(f"| {nz} | " + " | ".join(
             f"{_fmt(sweep[nz][f'{f}_{s}']['rms'])} / {_fmt(sweep[nz][f'{f}_{s}']['aggregate'])}"
             for f, s in _sweep_cases(rows)) + " |")
+    clean = ctx.summary["clean_arm_noise_free"]
+    sweep_lines.append("| 0.0, arm without imperfections | " + " | ".join(
+        f"{_fmt(clean[f'{f}_{s}']['rms'])} / {_fmt(clean[f'{f}_{s}']['aggregate'])}"
+        for f, s in _sweep_cases(rows)) + " |")
     ctx.report.append(
         "## 2. Choice of observables (Figs. conv_mono, conv_delay)\n\n"
         "**Paper:** monomials get worse as their order grows (1..11); time delays get better up to 10; "
@@ -211,9 +227,29 @@ def _step_study(ctx: _Context) -> None:
         f"![delays]({ctx.figure('conv_delay', f_delay)})\n\n![monomials]({ctx.figure('conv_mono', f_mono)})\n\n"
         "The paper's metric divides each sample's prediction error by that sample's motion, so samples "
         "where the arm barely moves, and marker noise, dominate it; the ratio of sums does not. "
-        "Sweep over marker noise (paper's e_RMS / ratio of sums):\n\n" + "\n".join(sweep_lines) + "\n\n"
+        "Sweep over marker noise (paper's e_RMS / ratio of sums; the last row is the arm without valve play, "
+        "supply fluctuation and creep, noise-free):\n\n" + "\n".join(sweep_lines) + "\n\n"
+        + _paper_match_sentence(ctx.summary) + "\n\n"
         f"![noise]({ctx.figure('noise_sweep', f_noise)})\n"
     )
+
+
+def _paper_match_sentence(summary: dict[str, Any]) -> str:
+    """Where the paper's ~15% one-step error with 10 delays is (or is not) matched here."""
+    hits = [nz for nz, cases in summary["noise_sweep"].items()
+            if (cases.get("delays_10", {}).get("rms") or np.inf) <= 0.2]
+    clean = summary["clean_arm_noise_free"].get("delays_10", {})
+    robust = summary["one_step_error_robust"]["delays"].get("10")
+    parts = ["**Paper's ~15% with 10 delays:** "]
+    if hits:
+        parts.append(f"the paper's metric reaches <= 0.2 on the realistic arm at marker noise {', '.join(hits)} mm. ")
+    else:
+        parts.append("the paper's metric does not reach it on the realistic arm at any noise level swept "
+                     "(the valve play makes near-stationary samples dominate it). ")
+    if clean.get("rms") is not None:
+        parts.append(f"On the arm without imperfections and noise-free markers it is {_fmt(clean['rms'])}. ")
+    parts.append(f"The ratio of sums with 10 delays at the main noise level is {_fmt(robust)}.")
+    return "".join(parts)
 
 
 def _sweep_cases(rows: list[dict[str, Any]]) -> list[tuple[str, int]]:

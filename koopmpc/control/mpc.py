@@ -512,6 +512,10 @@ class MPC:
     def step(self, z: Any, y_ref: Any, disturbance: Any = None) -> np.ndarray:
         """Solve the MPC problem from ``z`` and return the first move (and remember it as applied).
 
+        For real-time use call :meth:`reset` with ``u_prev`` (the input the plant holds) before
+        the first step: without it the first move is free of the rate terms and needs a second
+        QP, built on that first call (hundreds of ms at n = 495).
+
         Parameters
         ----------
         z : array_like of shape (n,)

@@ -45,6 +45,7 @@ from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.estimation.kalman import LiftedKalmanFilter, fill_missing_history
 from koopmpc.estimation.noise import estimate_process_noise
+from koopmpc.experiments.poses import DEFAULT_Q_PER_MM2, STEADY_WINDOW_S
 from koopmpc.loop import LoopResult, run_closed_loop, run_open_loop
 
 __all__ = [
@@ -70,9 +71,9 @@ __all__ = [
     "side_load",
 ]
 
-#: MPC horizon (samples, 1 s) and output weight (per mm^2 on every marker coordinate).
+#: MPC horizon (samples, 1 s); the output weight (per mm^2 on every marker coordinate) and the
+#: steady-state window are the open-loop pose study's (DEFAULT_Q_PER_MM2, STEADY_WINDOW_S).
 DEFAULT_HORIZON = 30
-DEFAULT_Q_PER_MM2 = 1.0
 #: Command and command-change weights (per duty^2) that worked on the realistic arm: the
 #: prototype's values for the full delay model (PLANT.md, "Controller trials"), ten times the
 #: rate weight for modal reductions, whose larger prediction errors made the lighter weights
@@ -83,8 +84,7 @@ REDUCED_MODEL_WEIGHTS = (1e6, 1e6)
 #: within a few samples; 1e-4 (the filter's default ratio for 0.1 mm markers) took tens of
 #: seconds on the raw-coordinate model, whose constant mode (eigenvalue 1) it competes with.
 DEFAULT_DISTURBANCE_NOISE_MM2 = 0.1
-#: Steady-state window (s), as in the open-loop pose study, and the markers' lost fraction.
-STEADY_WINDOW_S = 2.0
+#: Fraction of marker readings lost in the closed-loop trials.
 DEFAULT_DROPOUT = 0.1
 
 
