@@ -187,7 +187,8 @@ class KoopmanModel:
         return one_step_error(self, data)
 
     def to_statespace(self) -> Any:
-        """A python-control discrete-time ``StateSpace`` (needs the ``control`` package)."""
+        """A python-control discrete-time ``StateSpace`` (needs python-control: ``pip install control``,
+        also part of the ``all`` extra)."""
         from koopmpc.errors import require
 
         control = require("control", "all", "KoopmanModel.to_statespace")

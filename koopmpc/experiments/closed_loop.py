@@ -1277,7 +1277,7 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
     ``"lqr_plans"``, ``"lqr_settings"``; computed here when missing), ``ctx.out``,
     ``ctx.figure`` and ``ctx.executor``.
 
-    Experiments (quick mode: the static pose, the full model, short runs, no ablation):
+    Experiments (quick mode: both poses with the full model only, short runs, no ablation):
 
     * both poses, every model size, nominal and mismatched arm (tip 50 g, muscles 15% weaker),
       marker noise and 10% lost markers: closed-loop MPC + offset-free Kalman filter, and the
@@ -1316,7 +1316,7 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
     plans_all = ctx.shared.get("lqr_plans") or {}
     keys = ["full"] + [str(n) for n in c.mode_counts if str(n) in ctx.models]
     if quick:
-        keys, poses = ["full"], {k: v for k, v in poses.items() if k == "static"} or dict(list(poses.items())[:1])
+        keys = ["full"]
     verify = ctx.data["verify"]
     noises = {k: noise_model(ctx.models[k], verify) for k in keys}
     pose_list = tuple(poses.values())
@@ -1622,7 +1622,7 @@ def _report(
         f"half; measurement noise (0.1 mm)^2 plus the model's reconstruction error of the markers: "
         + ", ".join(f"{k} {_fmt(v, 2)} mm" for k, v in settings["reconstruction_rms_mm"].items())
         + f" RMS; disturbance random walk {settings['disturbance_noise_mm2']:g} mm^2 per sample). "
-        + ("Quick run: the static pose and the full model only, short runs, no ablation. " if quick else "")
+        + ("Quick run: the full model only, short runs, no ablation. " if quick else "")
         + f"Runtime {settings['runtime_s']:.1f} s.\n",
         "### Poses: open-loop LQR (the paper's method) vs closed-loop MPC + Kalman filter\n",
         "| pose | model | nominal: open loop steady / RMS (mm) | nominal: closed loop steady / RMS (mm) | "
