@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import scipy.linalg
@@ -280,6 +282,18 @@ def test_initialize_from_history_all_lost_channel_uses_steady_state():
     with pytest.warns(NumericalWarning, match="steady-state output"):
         z = kf.initialize_from_history(np.array([[1.0, np.nan]]), np.array([[0.2]]))
     np.testing.assert_allclose(z, [1.0, 2.0 * 0.2 / 0.2])
+
+
+def test_initialize_from_history_uses_a_given_fallback_output_without_warning():
+    A = np.diag([1.0, 0.8])  # an eigenvalue at 1: the steady-state output is not defined
+    model = KoopmanModel(A, np.array([[0.0], [2.0]]), np.eye(2), 0.1, observables=Identity())
+    kf = LiftedKalmanFilter(model, 0.1, 0.1, mode="steady_state")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NumericalWarning)
+        z = kf.initialize_from_history(np.array([[np.nan, 3.0]]), np.array([[0.2]]), fallback_output=[-4.0, 0.0])
+    np.testing.assert_allclose(z, [-4.0, 3.0])
+    with pytest.raises(KoopmpcError, match="fallback_output"):
+        kf.initialize_from_history(np.array([[np.nan, 3.0]]), fallback_output=[1.0, 2.0, 3.0])
 
 
 def test_divergence_is_reported_not_silent():

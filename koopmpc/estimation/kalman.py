@@ -444,6 +444,7 @@ class LiftedKalmanFilter:
         P0: Any = None,
         d0: Any = None,
         warn: bool = True,
+        fallback_output: Any = None,
     ) -> np.ndarray:
         """Reset from the lift of a measured history (``model.lift``) and return ``z``.
 
@@ -464,6 +465,10 @@ class LiftedKalmanFilter:
         warn : bool
             Warn when a channel had to take the steady-state output (callers that know the
             plant starts at rest, such as :func:`koopmpc.loop.run_closed_loop`, pass False).
+        fallback_output : array_like, shape (p,), optional
+            Values for channels without any finite value (e.g. the robot's known rest pose).
+            Prefer it for delay models fitted on raw coordinates: their ``A`` has an eigenvalue
+            at 1 (the markers' constant offset), which makes ``C (I - A)^-1 B u`` meaningless.
 
         Returns
         -------
@@ -481,7 +486,10 @@ class LiftedKalmanFilter:
             check_shape(u, (None, self._m), "u_history")
         empty = ~np.isfinite(y).any(axis=0)
         fallback = None
-        if empty.any():
+        if empty.any() and fallback_output is not None:
+            fallback = as_array(fallback_output, "fallback_output", ndim=1)
+            check_shape(fallback, (self._p,), "fallback_output")
+        elif empty.any():
             u_last = u[-1] if u is not None and u.shape[0] else np.zeros(self._m)
             fallback = self._C @ _steady_state(self._A, self._B, u_last)
             if warn:
