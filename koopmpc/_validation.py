@@ -121,3 +121,25 @@ def weight_matrix(value: Any, size: int, name: str, *, definite: bool = False) -
     if eigmin < -1e-10 * scale:
         raise KoopmpcError(f"{name} must be positive semi-definite (smallest eigenvalue {eigmin:.3g})")
     return mat
+
+
+def model_matrices(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, B, C)`` of any object with those attributes, checked: shapes ``(n, n)``, ``(n, m)``, ``(p, n)``, finite.
+
+    Controllers and filters accept a :class:`koopmpc.KoopmanModel` or any stand-in with the
+    three matrices; this is the one place that checks them.
+    """
+    try:
+        A, B, C = model.A, model.B, model.C
+    except AttributeError as exc:
+        raise KoopmpcError(
+            f"model must have A, B and C matrices (a KoopmanModel), got {type(model).__name__}"
+        ) from exc
+    A = as_array(A, "model.A", ndim=2)
+    n = A.shape[0]
+    check_shape(A, (n, n), "model.A")
+    B = as_array(B, "model.B", ndim=2)
+    check_shape(B, (n, None), "model.B")
+    C = as_array(C, "model.C", ndim=2)
+    check_shape(C, (None, n), "model.C")
+    return A, B, C

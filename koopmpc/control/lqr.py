@@ -35,11 +35,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from koopmpc._validation import as_array, positive_int, weight_matrix
+from koopmpc._validation import as_array, model_matrices, positive_int, weight_matrix
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.steady_state import (
     SteadyStateSolver,
-    _model_matrices,
     _resolve_input_map,
     natural_z_ref,
 )
@@ -181,7 +180,7 @@ class LQR:
             raise KoopmpcError(f"law must be 'steady_state' or 'paper', got {law!r}")
         if target not in ("steady_state", "equilibrium", "natural"):
             raise KoopmpcError(f"target must be 'steady_state', 'equilibrium' or 'natural', got {target!r}")
-        A, B, C = _model_matrices(model)
+        A, B, C = model_matrices(model)
         self.model = model
         self.law = law
         self.target_kind = target

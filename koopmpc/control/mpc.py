@@ -27,11 +27,11 @@ from typing import Any, Literal
 
 import numpy as np
 
-from koopmpc._validation import as_array, positive_float, positive_int, weight_matrix
+from koopmpc._validation import as_array, model_matrices, positive_float, positive_int, weight_matrix
 from koopmpc.control.condensed import MPCData, ParametricQP, condensed_qp, cost_scale, sparse_qp
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.qp import QPInfo, QPSolver, make_solver
-from koopmpc.control.steady_state import SteadyStateSolver, _model_matrices
+from koopmpc.control.steady_state import SteadyStateSolver
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.riccati import solve_dare
 
@@ -212,7 +212,7 @@ class MPC:
         warm_start: bool = True,
         solver_options: dict[str, Any] | None = None,
     ) -> None:
-        A, B, C = _model_matrices(model)
+        A, B, C = model_matrices(model)
         if not isinstance(input_map, InputMap):
             raise KoopmpcError(f"input_map must be an InputMap, got {type(input_map).__name__}")
         if formulation not in ("condensed", "sparse"):

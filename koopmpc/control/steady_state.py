@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 import scipy.linalg
 
-from koopmpc._validation import as_array, positive_float
+from koopmpc._validation import as_array, model_matrices, positive_float
 from koopmpc.control.input_map import InputMap
 from koopmpc.errors import KoopmpcError, NumericalWarning
 
@@ -59,17 +59,6 @@ class SteadyState:
     residual: float
     reachable: bool
     output_error: float
-
-
-def _model_matrices(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    try:
-        A, B, C = (np.asarray(getattr(model, k), dtype=float) for k in ("A", "B", "C"))
-    except AttributeError as exc:
-        raise KoopmpcError(f"model must have A, B and C matrices, got {type(model).__name__}") from exc
-    n = A.shape[0]
-    if A.shape != (n, n) or B.ndim != 2 or B.shape[0] != n or C.ndim != 2 or C.shape[1] != n:
-        raise KoopmpcError(f"model matrices have inconsistent shapes: A {A.shape}, B {B.shape}, C {C.shape}")
-    return A, B, C
 
 
 def _resolve_input_map(input_map: InputMap | None, n_model_inputs: int) -> tuple[np.ndarray, np.ndarray]:
@@ -124,7 +113,7 @@ class SteadyStateSolver:
         if method not in ("least_squares", "equilibrium"):
             raise KoopmpcError(f"method must be 'least_squares' or 'equilibrium', got {method!r}")
         self.method = method
-        A, B, C = _model_matrices(model)
+        A, B, C = model_matrices(model)
         self.n_lift, self.n_outputs = A.shape[0], C.shape[0]
         M, c = _resolve_input_map(input_map, B.shape[1])
         self.n_inputs = M.shape[1]
@@ -266,7 +255,7 @@ def natural_z_ref(model: Any, y_ref: Any, *, u_ref: Any = None, input_map: Input
     -------
     numpy.ndarray of shape (n,)
     """
-    _, B, C = _model_matrices(model)
+    _, B, C = model_matrices(model)
     y = as_array(y_ref, "y_ref", ndim=1)
     if y.shape != (C.shape[0],):
         raise KoopmpcError(f"y_ref must have shape ({C.shape[0]},), got {y.shape}")

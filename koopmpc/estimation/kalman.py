@@ -30,7 +30,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from koopmpc._validation import as_array, check_shape, weight_matrix
+from koopmpc._validation import as_array, check_shape, model_matrices, weight_matrix
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.riccati import solve_dare
 
@@ -181,7 +181,7 @@ class LiftedKalmanFilter:
         disturbance_noise: Any = None,
         riccati_method: RiccatiMethod = "doubling",
     ) -> None:
-        A, B, C = _model_matrices(model)
+        A, B, C = model_matrices(model)
         n, m, p = A.shape[0], B.shape[1], C.shape[0]
         if disturbance not in (None, "output", "input"):
             raise KoopmpcError(f"disturbance must be None, 'output' or 'input', got {disturbance!r}")
@@ -603,23 +603,6 @@ class LiftedKalmanFilter:
 
 
 # ---------------------------------------------------------------------- helpers
-def _model_matrices(model: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    try:
-        A, B, C = model.A, model.B, model.C
-    except AttributeError as exc:
-        raise KoopmpcError(
-            f"model must have A, B and C matrices (a KoopmanModel), got {type(model).__name__}"
-        ) from exc
-    A = as_array(A, "model.A", ndim=2)
-    n = A.shape[0]
-    check_shape(A, (n, n), "model.A")
-    B = as_array(B, "model.B", ndim=2)
-    check_shape(B, (n, None), "model.B")
-    C = as_array(C, "model.C", ndim=2)
-    check_shape(C, (None, n), "model.C")
-    return A, B, C
-
-
 def _steady_state(A: np.ndarray, B: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Lifted steady state ``(I - A)^-1 B u`` (least squares if ``I - A`` is singular)."""
     z, *_ = np.linalg.lstsq(np.eye(A.shape[0]) - A, B @ u, rcond=None)

@@ -45,7 +45,7 @@ from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.estimation.kalman import LiftedKalmanFilter, fill_missing_history
 from koopmpc.estimation.noise import estimate_process_noise
-from koopmpc.experiments.poses import DEFAULT_Q_PER_MM2, STEADY_WINDOW_S
+from koopmpc.experiments.poses import DEFAULT_Q_PER_MM2, STEADY_WINDOW_S, write_rows_csv
 from koopmpc.loop import LoopResult, run_closed_loop, run_open_loop
 
 __all__ = [
@@ -1301,7 +1301,6 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
         _report,
         _targets,
         _tracking_summary,
-        _write_rows,
     )
     from koopmpc.experiments.poses import DEFAULT_R_PER_DUTY2 as LQR_R
     from koopmpc.experiments.poses import choose_poses
@@ -1437,7 +1436,7 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
     }
 
     # ---------------------------------------------------------------- files and figures
-    _write_rows(out / "closed_loop_runs.csv", [r.summary() for r in all_runs])
+    write_rows_csv(out / "closed_loop_runs.csv", [r.summary() for r in all_runs])
     figures = _figures(ctx, out, poses, keys, main_runs, tracking, push_runs, push_start, quick)
     (out / "closed_loop.json").write_text(json.dumps(to_jsonable({
         "poses": summary_poses, "targets": targets, "timing": timing, "ablation": ablation_summary,

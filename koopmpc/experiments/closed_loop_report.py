@@ -68,21 +68,6 @@ def _push_summary(runs: Sequence[ClosedLoopRun], start_s: float, force_N: Sequen
     return out
 
 
-def _write_rows(path: Path, rows: list[dict[str, Any]]) -> Path:
-    """One CSV row per run (the union of the keys as columns)."""
-    import csv
-
-    keys: list[str] = []
-    for r in rows:
-        keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=keys)
-        writer.writeheader()
-        for r in rows:
-            writer.writerow({k: "" if r.get(k) is None else r.get(k) for k in keys})
-    return path
-
-
 def _figures(ctx: Any, out: Path, poses: Mapping[str, Any], keys: Sequence[str], runs: Sequence[ClosedLoopRun],
              tracking: Mapping[str, Any], push_runs: Sequence[ClosedLoopRun], push_start: float,
              quick: bool) -> dict[str, str]:

@@ -929,7 +929,7 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
     # numbers next to the figures
     rows = [{"variant": v, **r.summary()} for v, per_pose in runs.items() for per in per_pose.values()
             for r in per.values()]
-    _write_csv(out / "poses_lqr.csv", rows)
+    write_rows_csv(out / "poses_lqr.csv", rows)
     _write_error_curves(out / "poses_lqr_errors.csv", runs)
     from koopmpc._json import to_jsonable
 
@@ -1004,7 +1004,8 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- files and report
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
+def write_rows_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
+    """One CSV row per dict, the union of their keys as columns (None and NaN as empty cells)."""
     keys: list[str] = []
     for r in rows:
         keys += [k for k in r if k not in keys]
@@ -1018,7 +1019,7 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
 
 def _cell(v: Any) -> Any:
     if isinstance(v, float):
-        return "" if not np.isfinite(v) else repr(v)
+        return "" if not np.isfinite(v) else repr(float(v))  # float(): numpy 2 reprs np.float64(...)
     if isinstance(v, (list, tuple)):
         return " ".join(f"{x:.6g}" if isinstance(x, float) else str(x) for x in v)
     return "" if v is None else v
