@@ -194,6 +194,7 @@ def fit_hdmd_distributed(
         items = list(data)
         if not items:
             raise KoopmpcError("data must hold at least one Dataset or path, got none")
+        tasks: Sequence[_ArrayTask | _FileTask]
         if all(isinstance(d, (str, Path)) for d in items):
             tasks, spec = _file_tasks(items, observables, exploit_structure, chunk_rows)
         elif all(isinstance(d, Dataset) for d in items):

@@ -29,7 +29,7 @@ def dare_residual(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, X:
     """Relative residual ``||A'XA - X - A'XB (R + B'XB)^{-1} B'XA + Q||_F / max(||X||_F, ||Q||_F)``."""
     BXA = B.T @ X @ A
     res = A.T @ X @ A - X - BXA.T @ np.linalg.solve(R + B.T @ X @ B, BXA) + Q
-    return float(np.linalg.norm(res) / max(np.linalg.norm(X), np.linalg.norm(Q), 1e-300))
+    return float(np.linalg.norm(res)) / max(float(np.linalg.norm(X)), float(np.linalg.norm(Q)), 1e-300)
 
 
 def _symmetric(M: np.ndarray) -> np.ndarray:
@@ -64,9 +64,9 @@ def _doubling(
         Ak = Ak @ WA
         if not np.isfinite(H_next).all():
             return H_next, k, False
-        step = np.linalg.norm(H_next - H, 1)
+        step = float(np.linalg.norm(H_next - H, 1))
         H = H_next
-        scale = max(np.linalg.norm(H, 1), np.finfo(float).tiny)
+        scale = max(float(np.linalg.norm(H, 1)), float(np.finfo(float).tiny))
         # converged, or at the rounding floor: small steps that stopped shrinking
         if step <= tol * scale or (step <= 1e-8 * scale and step >= previous):
             return H, k, True

@@ -131,7 +131,7 @@ def arm_mjcf(params: ArmParameters | None = None) -> str:
     ]
     for j in range(N_MUSCLES):
         lines.append(f'    <site name="t{j}_0" pos="{_xyz(_site_xyz(p, j, 0, p.tendon_radius_m))}"/>')
-    markers = {
+    markers: dict[int, list[tuple[int, int]]] = {
         (level + 1) * (N_SEGMENTS // MARKERS_PER_MUSCLE) - 1: [] for level in range(MARKERS_PER_MUSCLE)
     }
     for k, (j, level) in enumerate(marker_layout()):
