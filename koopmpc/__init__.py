@@ -9,6 +9,7 @@ matrices; :func:`fit_hdmd` identifies a :class:`KoopmanModel` ``z+ = A z + B u, 
 ``import koopmpc`` imports neither MuJoCo nor matplotlib nor dask.
 """
 
+from koopmpc.control.controller import KoopmanController
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, MissingExtraError, ModelFileError, NumericalWarning
 from koopmpc.fit import fit_hdmd
@@ -22,6 +23,7 @@ __all__ = [
     "Dataset",
     "Delays",
     "Identity",
+    "KoopmanController",
     "KoopmanModel",
     "KoopmpcError",
     "MissingExtraError",

@@ -2,10 +2,12 @@
 
 Both share an :class:`InputMap` (decision variables, their bounds, and the map to the plant's
 valve signals, exhaust ``v = 1 - u``) and the steady-state target of a pose
-(:func:`steady_state_target`). ``import koopmpc.control`` imports neither MuJoCo, matplotlib
+(:func:`steady_state_target`). :class:`KoopmanController` puts the lifted Kalman filter, the MPC
+and the input map together for a lab's loop. ``import koopmpc.control`` imports neither MuJoCo, matplotlib
 nor dask.
 """
 
+from koopmpc.control.controller import ControllerStatus, KoopmanController
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.lqr import LQR, LQRPlan, LQRStatus
 from koopmpc.control.mpc import MPC, MPCPlan, MPCStatus
@@ -19,7 +21,9 @@ from koopmpc.control.steady_state import (
 __all__ = [
     "LQR",
     "MPC",
+    "ControllerStatus",
     "InputMap",
+    "KoopmanController",
     "LQRPlan",
     "LQRStatus",
     "MPCPlan",

@@ -14,6 +14,12 @@ duty^2 stay well conditioned. ``g`` is affine in the per-step data: ``q = F z + 
 + h``; ``F = 2 s Gamma' Qbar Phi`` (+ terminal part) is precomputed, so a step costs one
 ``(N m, n)`` matrix-vector product and never forms ``Phi z``.
 
+With reference preview (Korda and Mezic 2018, the tracked output given along the horizon,
+``Y_t = [y_t,1; ...; y_t,N]``) the constant-target column block ``G`` becomes ``G_N`` acting on
+the stacked ``Y_t``: ``q = F z + G_N Y_t + D u_prev + h``, still one matrix-vector product per
+step. ``G = G_N (1_N (x) I_p)``: a constant target is the special case of equal rows. Stage
+``k`` pulls ``u_k`` toward the steady-state input of ``y_t,k+1`` (the output it moves toward).
+
 The sparse form keeps the states ``z_1..z_N`` as variables with the dynamics as equality rows;
 it is larger but its matrices are sparse and do not grow with ``N`` squared.
 """
@@ -109,7 +115,9 @@ class MPCData:
 class ParametricQP:
     """A QP ``0.5 x'Hx + q'x, l <= [I; A_ineq] x <= u`` whose data are affine in the step data.
 
-    Per step the linear term is ``q = q_z z + q_y y_t + q_u u_prev + q_0`` and the bounds are
+    Per step the linear term is ``q = q_z z + q_y y_t + q_u u_prev + q_0`` (with reference
+    preview ``q_Y Y_t`` replaces ``q_y y_t``, ``Y_t`` the ``(N p,)`` stacked tracked outputs
+    ``y_1..y_N``) and the bounds are
     ``l_0``/``u_0`` shifted by ``z_matrix z`` on the rows ``z_rows`` and by ``-d[d_index]`` on
     the rows ``d_rows``; the first move's simple bounds are intersected with the rate limit
     around ``u_prev`` (``first_move_box``). The first ``nv`` entries of the bounds are the
@@ -137,6 +145,7 @@ class ParametricQP:
     q_z: Any
     q_y: np.ndarray
     q_u: np.ndarray | None
+    q_Y: Any
     l_0: np.ndarray
     u_0: np.ndarray
     z_rows: np.ndarray
@@ -170,26 +179,38 @@ class ParametricQP:
     def __post_init__(self) -> None:
         self.static_bounds = self.bounds_static  # looked up every step
         # dense case: one matrix-vector product [q_z q_y q_u] @ [z; y_t; u_prev] per step
-        self._stacked = None
+        self._stacked = self._stacked_preview = None
+        self._p = self.q_y.shape[1]
         if not sp.issparse(self.q_z):
-            parts = [self.q_z, self.q_y] + ([self.q_u] if self.q_u is not None else [])
-            self._stacked = np.ascontiguousarray(np.hstack(parts))
+            u_part = [self.q_u] if self.q_u is not None else []
+            self._stacked = np.ascontiguousarray(np.hstack([self.q_z, self.q_y, *u_part]))
             self._theta = np.zeros(self._stacked.shape[1])
-            self._n, self._p = self.q_z.shape[1], self.q_y.shape[1]
+            self._n = self.q_z.shape[1]
+            self._u_part = u_part
 
     def linear_term(self, z: np.ndarray, y_t: np.ndarray, u_prev: np.ndarray | None) -> np.ndarray:
-        """``q = q_z z + q_y y_t + q_u u_prev + q_0`` for the step data (scaled units)."""
+        """``q = q_z z + q_y y_t + q_u u_prev + q_0`` for the step data (scaled units).
+
+        ``y_t`` of shape ``(p,)`` is a target held over the horizon; of shape ``(N, p)`` it is
+        the tracked output along the horizon (row ``k`` for ``y_{k+1}``, reference preview).
+        """
+        preview = y_t.ndim == 2
         if self._stacked is not None:
-            theta, n, p = self._theta, self._n, self._p
+            if preview and self._stacked_preview is None:  # built on first use: (N m, n + N p + m)
+                self._stacked_preview = np.ascontiguousarray(np.hstack([self.q_z, self.q_Y, *self._u_part]))
+                self._theta_preview = np.zeros(self._stacked_preview.shape[1])
+            M, theta = (self._stacked_preview, self._theta_preview) if preview else (self._stacked, self._theta)
+            n = self._n
+            k = n + y_t.size
             theta[:n] = z
-            theta[n : n + p] = y_t
+            theta[n:k] = y_t.reshape(-1)
             if self.q_u is not None:
-                theta[n + p :] = 0.0 if u_prev is None else u_prev
-            q = self._stacked @ theta
+                theta[k:] = 0.0 if u_prev is None else u_prev
+            q = M @ theta
             q += self.q_0
             return q
         q = self.q_z @ z
-        q += self.q_y @ y_t
+        q += self.q_Y @ y_t.reshape(-1) if preview else self.q_y @ y_t
         q += self.q_0
         if self.q_u is not None and u_prev is not None:
             q += self.q_u @ u_prev
@@ -220,6 +241,7 @@ def _assemble(
     q_z: Any,
     q_y: np.ndarray,
     q_u: np.ndarray | None,
+    q_Y: Any,
     simple: tuple[np.ndarray, np.ndarray],
     blocks: list[tuple],
     b_z: tuple[str, Any] | None,
@@ -267,6 +289,7 @@ def _assemble(
         q_z=q_z,
         q_y=q_y,
         q_u=q_u,
+        q_Y=q_Y,
         l_0=np.concatenate(lows),
         u_0=np.concatenate(highs),
         z_rows=z_rows,
@@ -403,7 +426,8 @@ def condensed_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQ
     # g = Gamma'Qbar(Phi z + psi - 1 y_t) - Rbar 1 u_ref - D'Sbar e1 u_prev + GN'P(A^N z + wN - z_ref)
     Hc = Gamma.T @ Qbar_Gamma + Rbar + (D.T @ Sbar @ D).toarray()
     F = Qbar_Gamma.T @ Phi  # (N m, n): Gamma' Qbar Phi, precomputed once
-    G = -Qbar_Gamma.T @ np.tile(np.eye(p), (N, 1)) - np.tile(data.R, (N, 1)) @ data.K_u
+    # preview: column block j of G_N multiplies y_t,j+1 (stage j's output and its steady-state input)
+    G_N = -Qbar_Gamma.T - np.kron(np.eye(N), data.R @ data.K_u)
     h = Qbar_Gamma.T @ psi - np.tile(data.R @ data.u_ref0, N)
     q_u = None
     if not first_move_free and np.any(data.S):
@@ -416,9 +440,10 @@ def condensed_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQ
         GNP = GN.T @ data.P
         Hc += GNP @ GN
         F += GNP @ AN
-        G -= GNP @ data.K_z
+        G_N[:, (N - 1) * p :] -= GNP @ data.K_z  # the terminal target is that of the last output
         h += GNP @ (wN - data.z_ref0)
     Hc = 0.5 * (Hc + Hc.T)
+    G = G_N.reshape(nu, N, p).sum(axis=1)  # a constant target: every row of Y_t equal
 
     # slack variables and soft output rows: Gamma_j U + s_j >= lo_j - Phi_j z - psi_j - d_j, and <=
     lo_idx, hi_idx = data.bounded_outputs()
@@ -433,6 +458,8 @@ def condensed_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQ
     q_z[:nu] = 2 * s * F
     q_y = np.zeros((nv, p))
     q_y[:nu] = 2 * s * G
+    q_Y = np.zeros((nv, N * p))
+    q_Y[:nu] = 2 * s * G_N
     q_uprev = None
     if q_u is not None:
         q_uprev = np.zeros((nv, m))
@@ -453,6 +480,7 @@ def condensed_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQ
         q_z=q_z,
         q_y=q_y,
         q_u=q_uprev,
+        q_Y=q_Y,
         simple=(
             np.concatenate([np.tile(data.lower, N), np.zeros(ns)]),
             np.concatenate([np.tile(data.upper, N), np.full(ns, np.inf)]),
@@ -513,6 +541,15 @@ def sparse_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQP:
     if data.P is not None:
         q_y[nu + nz - n : nu + nz] -= data.P @ data.K_z
         q_0[nu + nz - n : nu + nz] -= data.P @ data.z_ref0
+    # preview: stage k's input and state z_{k+1} take y_t,k+1
+    terminal = sp.csr_matrix((n, N * p))
+    if data.P is not None:
+        terminal = sp.hstack([sp.csr_matrix((n, (N - 1) * p)), sp.csr_matrix(data.P @ data.K_z)], format="csr")
+    q_Y = -2 * s * sp.vstack([
+        sp.kron(sp.eye(N), sp.csr_matrix(data.R @ data.K_u)),
+        sp.kron(sp.eye(N), sp.csr_matrix(CQ)) + sp.vstack([sp.csr_matrix((nz - n, N * p)), terminal]),
+        sp.csr_matrix((ns, N * p)),
+    ], format="csr")  # fmt: skip
     q_y *= 2 * s
     q_0 *= 2 * s
     if ns:
@@ -550,6 +587,7 @@ def sparse_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQP:
         q_z=sp.csr_matrix((nv, n)),
         q_y=q_y,
         q_u=q_u,
+        q_Y=q_Y,
         simple=(
             np.concatenate([np.tile(data.lower, N), np.full(nz, -np.inf), np.zeros(ns)]),
             np.concatenate([np.tile(data.upper, N), np.full(nz, np.inf), np.full(ns, np.inf)]),

@@ -90,8 +90,8 @@ class MPCPlan:
         onto the bounds).
     y : numpy.ndarray of shape (N, p)
         Predicted outputs ``C z_k + d``, ``k = 1..N``, of the model under ``u``.
-    u_ref : numpy.ndarray of shape (m,)
-        The steady-state input the cost pulls toward.
+    u_ref : numpy.ndarray of shape (m,) or (N, m)
+        The steady-state input the cost pulls toward (per stage with reference preview).
     cost : float
         ``J`` of ``u`` (physical units, all terms).
     status : MPCStatus
@@ -434,7 +434,16 @@ class MPC:
         return arr
 
     def _tracked(self, y_ref: Any, disturbance: Any) -> tuple[np.ndarray, np.ndarray | None]:
-        y = self._vector(y_ref, self.n_outputs, "y_ref")
+        arr = np.asarray(y_ref, dtype=float)
+        if arr.ndim == 2:  # reference preview: one row per predicted output y_1..y_N
+            N, p = self.horizon, self.n_outputs
+            if arr.shape != (N, p):
+                raise KoopmpcError(f"y_ref as a preview must have shape ({N}, {p}) (horizon, outputs), got {arr.shape}")
+            if not math.isfinite(arr.sum()):
+                as_array(arr, "y_ref")
+            y = arr
+        else:
+            y = self._vector(y_ref, self.n_outputs, "y_ref")
         if disturbance is None:
             return y, None
         d = self._vector(disturbance, self.n_outputs, "disturbance")
@@ -487,7 +496,7 @@ class MPC:
                 U = np.vstack([self._plan[1:], self._plan[-1:]])
                 fallback = "shifted_plan"
             else:
-                U = np.tile(self._u_ref0 + self._K_u @ y_t, (N, 1))
+                U = np.tile(self._u_ref0, (N, 1)) + np.atleast_2d(y_t) @ self._K_u.T  # (N, m) either way
                 fallback = "reference_input"
             self.n_fallbacks += 1
         # the first move is feasible exactly, whatever the solver tolerance
@@ -520,8 +529,10 @@ class MPC:
         ----------
         z : array_like of shape (n,)
             Current (estimated) lifted state.
-        y_ref : array_like of shape (p,)
-            Desired output.
+        y_ref : array_like of shape (p,) or (N, p)
+            Desired output: held over the horizon, or along it (reference preview, Korda and
+            Mezic 2018: row ``k`` is the target of the predicted output ``y_{k+1}``, and the
+            input ``u_k`` is pulled toward its steady-state input).
         disturbance : array_like of shape (p,), optional
             Estimated output disturbance ``d`` (``y = C z + d``); ``y_ref - d`` is tracked and the
             output bounds apply to ``C z_k + d``.
@@ -560,7 +571,7 @@ class MPC:
             U[1:] = np.minimum(np.maximum(U[1:], self._lower), self._upper)
         zz = self._vector(z, self.n_lift, "z")
         y_t, d = self._tracked(y_ref, disturbance)
-        u_ref = self._u_ref0 + self._K_u @ y_t
+        u_ref = self._u_ref0 + y_t @ self._K_u.T  # (m,), or (N, m) with preview
         Y = self._predict(zz, U)
         cost = self._cost(zz, U, Y, y_t, u_ref)
         self.status.step_time_s = time.perf_counter() - t0
@@ -584,7 +595,7 @@ class MPC:
         cost += np.einsum("ki,ij,kj->", U - u_ref, self.R, U - u_ref)
         cost += np.einsum("ki,ij,kj->", du, self.S, du)
         if self._data.P is not None:
-            z_ref = self._data.z_ref0 + self._data.K_z @ y_t
+            z_ref = self._data.z_ref0 + self._data.K_z @ (y_t if y_t.ndim == 1 else y_t[-1])
             dz = self._z_terminal - z_ref
             cost += dz @ self._data.P @ dz
         return float(cost)

@@ -140,6 +140,12 @@ class LiftedKalmanFilter:
         ``Q_d[j, j] = ratio * mean(diag R) / (||G[:, j]||^2 / p)``.
     riccati_method : {"doubling", "scipy"}
         Solver of the filter's Riccati equation (:func:`solve_dare`).
+    rest_output : array_like of shape (p,), optional
+        A start from rest: the plant's outputs at rest (e.g. the arm's rest pose, mm), the value
+        :meth:`initialize_from_history` gives a channel lost in the whole start-up history (NaN
+        entries: unknown, those take the model's steady-state output). Prefer it for delay
+        models fitted on raw coordinates, whose ``A`` has an eigenvalue at 1 that makes their
+        own steady-state output meaningless.
 
     Notes
     -----
@@ -180,6 +186,7 @@ class LiftedKalmanFilter:
         mode: FilterMode = "time_varying",
         disturbance_noise: Any = None,
         riccati_method: RiccatiMethod = "doubling",
+        rest_output: Any = None,
     ) -> None:
         A, B, C = model_matrices(model)
         n, m, p = A.shape[0], B.shape[1], C.shape[0]
@@ -191,6 +198,11 @@ class LiftedKalmanFilter:
             raise KoopmpcError(f"riccati_method must be 'doubling' or 'scipy', got {riccati_method!r}")
         self.model = model
         self._n, self._m, self._p = n, m, p
+        self.rest_output: np.ndarray | None = None
+        if rest_output is not None:
+            r = as_array(rest_output, "rest_output", ndim=1, allow_nan=True)
+            check_shape(r, (p,), "rest_output")
+            self.rest_output = r
         self._mode: FilterMode = mode
         self._disturbance: DisturbanceModel | None = disturbance
         self._riccati_method: RiccatiMethod = riccati_method
@@ -461,12 +473,15 @@ class LiftedKalmanFilter:
         u_history : array_like, shape (k, m), optional
             Model inputs before the current sample, oldest first (needed with input delays).
         P0, d0 : optional
-            As in :meth:`reset`.
+            As in :meth:`reset`; with an output disturbance ``d0`` defaults to the lift's
+            reconstruction error of the current sample, ``y_t - C z_0`` (zero for a full delay
+            model), so that a reduced model does not start with an output error it does not have.
         warn : bool
             Warn when a channel had to take the steady-state output (callers that know the
             plant starts at rest, such as :func:`koopmpc.loop.run_closed_loop`, pass False).
         fallback_output : array_like, shape (p,), optional
-            Values for channels without any finite value (e.g. the robot's known rest pose).
+            Values for channels without any finite value (e.g. the robot's known rest pose);
+            default the filter's ``rest_output``. NaN entries take the steady-state output.
             Prefer it for delay models fitted on raw coordinates: their ``A`` has an eigenvalue
             at 1 (the markers' constant offset), which makes ``C (I - A)^-1 B u`` meaningless.
 
@@ -486,25 +501,34 @@ class LiftedKalmanFilter:
             check_shape(u, (None, self._m), "u_history")
         empty = ~np.isfinite(y).any(axis=0)
         fallback = None
-        if empty.any() and fallback_output is not None:
-            fallback = as_array(fallback_output, "fallback_output", ndim=1)
-            check_shape(fallback, (self._p,), "fallback_output")
-        elif empty.any():
-            u_last = u[-1] if u is not None and u.shape[0] else np.zeros(self._m)
-            fallback = self._C @ _steady_state(self._A, self._B, u_last)
-            if warn:
-                warnings.warn(
-                    f"y_history channels {np.flatnonzero(empty).tolist()} have no finite value; "
-                    "using the model's steady-state output for them",
-                    NumericalWarning,
-                    stacklevel=2,
-                )
+        if empty.any():
+            if fallback_output is not None:
+                fallback = as_array(fallback_output, "fallback_output", ndim=1, allow_nan=True)
+                check_shape(fallback, (self._p,), "fallback_output")
+            elif self.rest_output is not None:
+                fallback = self.rest_output
+            unknown = empty & (~np.isfinite(fallback) if fallback is not None else True)
+            if unknown.any():
+                u_last = u[-1] if u is not None and u.shape[0] else np.zeros(self._m)
+                steady = self._C @ _steady_state(self._A, self._B, u_last)
+                fallback = steady if fallback is None else np.where(np.isfinite(fallback), fallback, steady)
+                if warn:
+                    warnings.warn(
+                        f"y_history channels {np.flatnonzero(unknown).tolist()} have no finite value; "
+                        "using the model's steady-state output for them",
+                        NumericalWarning,
+                        stacklevel=2,
+                    )
         y = fill_missing_history(y, fallback)
         if not callable(getattr(self.model, "lift", None)):
             raise KoopmpcError(
                 f"model must have a lift method (a KoopmanModel with observables), got {type(self.model).__name__}"
             )
         z0 = self.model.lift(y, u)
+        if d0 is None and self._disturbance == "output":
+            # the lift's reconstruction error of the current sample (zero for a delay model, whose
+            # C reads y_t from z): a reduced model must not start with an output error it has not
+            d0 = y[-1] - self._C @ z0
         self.reset(z0, P0=P0, d0=d0)
         return self.z
 

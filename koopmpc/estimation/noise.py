@@ -2,6 +2,9 @@
 
 * :func:`estimate_process_noise`: ``Q`` from the model's one-step lifted residuals
   ``z_{t+1} - A z_t - B u_t`` (what the lifted model, paper eq. liftedSystem, fails to predict).
+* :func:`noise_model`: both covariances a lifted filter needs from a model's residuals on a
+  recording it was not fitted on (:class:`NoiseModel`): ``Q`` as above and the per-channel
+  variance of what the lifted state cannot reconstruct of the current measurement.
 * :func:`estimate_measurement_noise`: ``R`` (diagonal) from the high-frequency content of each
   output channel: the ``k``-th differences of white noise of variance ``s^2`` have variance
   ``binom(2k, k) s^2`` (6 s^2 for second differences), while a motion that is smooth at the
@@ -10,6 +13,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from math import comb
 from typing import Any
 
@@ -19,7 +23,7 @@ from koopmpc._validation import positive_float, positive_int
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
 
-__all__ = ["estimate_measurement_noise", "estimate_process_noise"]
+__all__ = ["NoiseModel", "estimate_measurement_noise", "estimate_process_noise", "noise_model"]
 
 #: Ratio of a normal distribution's standard deviation to its median absolute deviation.
 _MAD_TO_STD = 1.482602218505602
@@ -137,3 +141,57 @@ def estimate_measurement_noise(
         else:
             var[j] = np.var(d)
     return np.maximum(var / comb(2 * k, k), floor)
+
+
+@dataclass(frozen=True)
+class NoiseModel:
+    """Covariances for a model's filter, estimated from (verification) data.
+
+    Attributes
+    ----------
+    process_noise : numpy.ndarray of shape (n, n)
+        Second moment of the one-step lifted residuals (:func:`estimate_process_noise`).
+    reconstruction_variance : numpy.ndarray of shape (p,)
+        Per-channel variance (output units squared) about its mean of ``y_t - C lift(history_t)``:
+        what the lifted state cannot represent of the current measurement (zero for a full delay
+        model, whose ``C`` selects ``y_t``; several mm^2 for the arm's modal reductions).
+    reconstruction_rms_mm : float
+        RMS over channels and samples of that error, mean included (for reports).
+    """
+
+    process_noise: np.ndarray
+    reconstruction_variance: np.ndarray
+    reconstruction_rms_mm: float = 0.0
+
+
+def noise_model(model: Any, data: Dataset) -> NoiseModel:
+    """Estimate the :class:`NoiseModel` of ``model`` from ``data``.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        With observables (reduced models included).
+    data : Dataset
+        Recordings the model was not fitted on (e.g. the verification half).
+
+    Returns
+    -------
+    NoiseModel
+    """
+    obs = getattr(model, "observables", None)
+    if obs is None:
+        raise KoopmpcError("model must have observables (to lift data), got none")
+    Q = estimate_process_noise(model, data)
+    C = np.asarray(model.C)
+    total, total_sq, count = np.zeros(C.shape[0]), np.zeros(C.shape[0]), 0
+    for chunk in obs.snapshot_chunks(data):
+        E = chunk.Y - chunk.Z @ C.T
+        total += E.sum(axis=0)
+        total_sq += (E**2).sum(axis=0)
+        count += E.shape[0]
+    if count == 0:
+        raise KoopmpcError("data holds no complete snapshot pair to estimate the reconstruction error from")
+    mean = total / count
+    var = np.maximum(total_sq / count - mean**2, 0.0)
+    return NoiseModel(process_noise=Q, reconstruction_variance=var,
+                      reconstruction_rms_mm=float(np.sqrt(np.mean(total_sq / count))))
