@@ -2,7 +2,7 @@
 
 Cases: the paper's 10-delay model size (n = 495 lifted states, p = 45 outputs, m = 3 valve
 commands) at horizons 10, 30 and 100, and a reduced model (n = 35, p = 45, m = 3) at horizon 30;
-plus the main case with a rate limit. The weights are the tuned ones of ``PLANT.md`` (Q = 1 per
+plus the main case with a rate limit. The weights are the tuned ones of ``docs/plant.md`` (Q = 1 per
 mm^2, R = 3e5 and S = 1e5 per duty^2) and the bounds the valves' [0.3, 0.85].
 
 Methods, all solving the same problems (the states, references and previous inputs of one
@@ -382,7 +382,7 @@ def run_case(case: str, model, N: int, steps: int, slow_steps: int, du_max=None,
     return rows
 
 
-# the issue's targets at the paper's size, read off the same run: (method, target ratio)
+# the targets of docs/benchmarks.md at the paper's size, read off the same run: (method, target ratio)
 _TARGETS = (
     ("user: cvxpy condensed (DPP)", 40.0),  # default at least 40x faster than condensed cvxpy
     ("user: OSQP direct (eps 1e-5, polish)", 3.0),  # and 3x faster than OSQP called directly

@@ -1,7 +1,7 @@
 """Speed of the simulated arm: cost of one 30 Hz sample and real-time factor of the paper's dataset.
 
-Target (PLANT.md): ~0.3 ms per sample, a 30-minute dataset (54,000 samples) in 18-23 s on two
-cores, i.e. >= 60x (measured 94-100x) real time. Cases, side by side in one run:
+Target (docs/plant.md): ~0.3 ms per sample, a 30-minute dataset (54,000 samples) in 18-23 s on two
+cores, i.e. >= 60x real time (results: docs/benchmarks.md). Cases, side by side in one run:
 
 * ``mj_step x10``: MuJoCo alone, 10 substeps per call (the floor);
 * ``HelicalArm.run``: the plant per sample (valves, pressure target, imperfections, markers),

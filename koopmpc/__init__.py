@@ -1,6 +1,6 @@
 """koopmpc: Koopman-operator modelling and model predictive control of soft robots.
 
-The data flow (``DESIGN.md``): a plant or a lab's recordings give a :class:`Dataset`;
+The data flow (``docs/architecture.md``): a plant or a lab's recordings give a :class:`Dataset`;
 observables (:class:`Delays`, :class:`Monomials`, :class:`Identity`, ...) lift it into snapshot
 matrices; :func:`fit_hdmd` identifies a :class:`KoopmanModel` ``z+ = A z + B u, y = C z``;
 :mod:`koopmpc.spectral` analyses and reduces it; :mod:`koopmpc.control` (LQR, MPC) and

@@ -1,6 +1,6 @@
 """Measured data: :class:`Dataset`, a list of episodes of outputs ``y``, inputs ``u`` and ``dt``.
 
-Time convention (see ``DESIGN.md``): ``y[t]`` is measured at sample ``t`` and ``u[t]`` is held
+Time convention (see ``docs/architecture.md``): ``y[t]`` is measured at sample ``t`` and ``u[t]`` is held
 from sample ``t`` to ``t + 1``, so the snapshot pair ``(y[t], y[t+1])`` belongs to ``u[t]``.
 NaN in ``y`` marks a lost marker reading; inputs must always be finite. No lifted window or
 snapshot pair may straddle two episodes, which is why episodes stay separate here.

@@ -9,7 +9,7 @@ Each sample of :func:`run_closed_loop`:
 3. the estimator is updated with ``(y_{k+1}, u_k)`` and gives ``z_{k+1}``.
 
 Only steps 1 and 3 count in :attr:`LoopResult.step_time_s`: the time a real controller would
-spend per sample. Time convention as in ``DESIGN.md``: ``u[k]`` is held from sample ``k`` to
+spend per sample. Time convention as in ``docs/architecture.md``: ``u[k]`` is held from sample ``k`` to
 ``k + 1``; ``y[0]`` is the measurement after the plant's reset.
 """
 

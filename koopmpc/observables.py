@@ -7,7 +7,7 @@ observables: chunked lifting, snapshot pairs ``(z_t, z_{t+1}, u_t)`` that never 
 episodes, dropping pairs touched by NaN (lost markers), and online lifting of one state from
 a measurement history (:meth:`Observable.lift`).
 
-Conventions (``DESIGN.md``): delays ``z_t = [y_t; y_{t-1}; ...; y_{t-d}]`` optionally followed
+Conventions (``docs/architecture.md``): delays ``z_t = [y_t; y_{t-1}; ...; y_{t-d}]`` optionally followed
 by past inputs ``u_{t-1} ... u_{t-d_u}`` (Korda–Mezić); monomials ``z = [y; y**2; ...; y**k]``
 element-wise (the paper's Fig. conv_mono); ``C`` selects ``y_t`` from ``z``
 (:meth:`Observable.output_indices`).

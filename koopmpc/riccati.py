@@ -5,9 +5,9 @@ steady-state Kalman filter.
 ``z+ = A z + w``, ``y = C z + v`` the prior covariance is ``solve_dare(A.T, C.T, W, V)``).
 
 scipy's :func:`scipy.linalg.solve_discrete_are` (generalised Schur decomposition of a 2n x 2n
-pencil) takes ~10 s at the paper's n = 495 on two cores; the structure-preserving doubling
-algorithm converges quadratically in typically 10-25 iterations of a few ``n^3`` products and
-is several times faster there (``benchmarks/bench_estimation.py``). Its answer is verified by
+pencil) is slow at the paper's n = 495; the structure-preserving doubling algorithm converges
+quadratically in typically 10-25 iterations of a few ``n^3`` products and is an order of
+magnitude faster there (timings: ``docs/benchmarks.md``, "estimation"). Its answer is verified by
 its residual and replaced by scipy's when the check fails.
 """
 

@@ -1,4 +1,4 @@
-"""The simulated arm against PLANT.md: layout, time alignment, valves, and the measured behaviour."""
+"""The simulated arm against docs/plant.md: layout, time alignment, valves, and the measured behaviour."""
 
 from __future__ import annotations
 
@@ -219,7 +219,7 @@ def test_instability_raises():
         arm.step([0.5, 0.5, 0.5])
 
 
-# ---------------------------------------------------------------------------- behaviour (PLANT.md)
+# ------------------------------------------------------------------------- behaviour (docs/plant.md)
 def _step(arm, j, after_s=5.0):
     from koopmpc.datasets import step_response
 
@@ -229,7 +229,7 @@ def _step(arm, j, after_s=5.0):
 @pytest.mark.parametrize("j", [0, 2])
 def test_step_overshoots_rings_and_settles(clean_arm, j):
     resp = _step(clean_arm, j)
-    assert 0.30 <= resp.overshoot <= 0.70  # PLANT.md: ~47%
+    assert 0.30 <= resp.overshoot <= 0.70  # docs/plant.md: ~47%
     assert 1.5 <= resp.ringing_hz <= 2.5  # ~2.0 Hz
     assert resp.settling_time_s(0.02) <= 5.0  # ~3 s
     assert 180 <= np.linalg.norm(resp.final_displacement_mm) <= 260  # ~210 mm sideways + rise
@@ -283,7 +283,7 @@ def test_valve_play_gives_hysteresis(real_arm, clean_arm):
         arm.run(hold(one_muscle(0), 2.0))
         above = settled_pose(arm, one_muscle(0, 0.575), settle_s=5.0, reset=False).tip_position_mm
         gaps[name] = np.linalg.norm(below - above)
-    assert gaps["real"] > 10.0  # PLANT.md: ~29 mm
+    assert gaps["real"] > 10.0  # docs/plant.md: ~31 mm
     assert gaps["clean"] < 1.0
 
 

@@ -350,8 +350,8 @@ class LQR:
 
         The law is rolled forward on the model, ``u_i = law(z_i)``, ``z_{i+1} = A z_i + B (M u_i
         + c)``, and the sequence is limited to the input map's bounds (the baseline has no
-        constraint handling). ``clip="deploy"`` (default, the paper's procedure and the issue's
-        definition) rolls the law out unconstrained and clips the finished sequence, as the
+        constraint handling). ``clip="deploy"`` (default: the paper's procedure, whose input sequences are
+        "determined in simulation") rolls the law out unconstrained and clips the finished sequence, as the
         valves clip what they are sent; ``clip="rollout"`` clips inside the rollout, so the law
         reacts to the saturation (on the arm this chattered between the bounds: it is a
         different, not a better, controller). Either way :attr:`last_plan_info` holds the

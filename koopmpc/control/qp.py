@@ -6,7 +6,7 @@ Every MPC problem is handed to a backend in one standard form (DAQP's)::
     subject to  l[:nv] <= x        <= u[:nv]      (simple bounds, one per variable; +-inf allowed)
                 l[nv:] <= A_ineq x <= u[nv:]      (general rows; l == u marks an equality)
 
-A backend follows the OSQP life cycle (``STYLE.md``): :meth:`QPSolver.setup` once with the
+A backend follows the life cycle of OSQP's Python interface: :meth:`QPSolver.setup` once with the
 matrices (factorisations and workspaces are built here), then :meth:`QPSolver.solve` per
 control step with the new linear term and, only when they changed, new bounds. Backends never
 raise for a failed solve: they return ``info.success = False`` with the backend's status text,
@@ -175,7 +175,7 @@ class DAQPSolver:
     changed) and ``solve()``. The model keeps the working set of the previous solve, so a slowly
     changing MPC problem is solved in a few active-set iterations. Setting a working set through
     ``update(sense=...)`` refactors it, which costs more than a few iterations (measured at the
-    arm's n = 495, N = 30: 3 iterations, ~43 us per step kept vs ~140 us shifted) but less than
+    arm's n = 495, N = 30: 3 iterations per step, a step about three times slower shifted) but less than
     many: on a reduced model whose active set moves with the horizon (34 iterations per step kept
     vs 11 shifted) the shifted working set saves a third of the step time, and with rate limits
     at n = 495 a shifted guess made things worse (5 iterations per step kept, 59 with a guess
@@ -439,7 +439,7 @@ class CvxpySolver:
     def __init__(self, cvxpy_solver: str = "CLARABEL", **solver_options: Any) -> None:
         from koopmpc.errors import require
 
-        require("cvxpy", "core", "the cvxpy MPC backend")
+        require("cvxpy", "all", "the cvxpy MPC backend")
         self.cvxpy_solver = str(cvxpy_solver).upper()
         self._options = dict(solver_options)
         self.parameters: dict[str, Any] = {}

@@ -7,13 +7,13 @@ Two modes share every public method:
 ``"time_varying"``
     The textbook filter (filterpy's :class:`~filterpy.kalman.KalmanFilter`): the covariance is
     propagated every sample, so the gain adapts to the initial uncertainty and to lost markers.
-    Costs ``O(n^3)`` per sample (dense ``A P A'`` and the Joseph-form correction): measured
-    ~110 ms at ``n = 495`` on two shared cores, slower than the arm's 30 Hz; 0.15 ms at ``n = 35``.
+    Costs ``O(n^3)`` per sample (dense ``A P A'`` and the Joseph-form correction): at ``n = 495``
+    a large part of the arm's 33 ms sample, or more (timings: ``docs/benchmarks.md``, "estimation").
 ``"steady_state"``
     A fixed gain from the filter's discrete algebraic Riccati equation, so one sample costs a
-    matrix-vector product with ``A`` and one with the ``(n, p)`` gain (measured 0.14 ms at
-    ``n = 495``, 0.02 ms at ``n = 35``; the Riccati solve at construction takes seconds at
-    495). Samples with lost markers use a one-off gain for that pattern of finite entries,
+    matrix-vector product with ``A`` and one with the ``(n, p)`` gain (two orders of magnitude
+    cheaper than the time-varying filter at ``n = 495``; the Riccati equation is solved once, at
+    construction). Samples with lost markers use a one-off gain for that pattern of finite entries,
     computed from the steady-state prior covariance and cached per pattern (see
     :class:`LiftedKalmanFilter`).
 
@@ -130,8 +130,8 @@ class LiftedKalmanFilter:
         ``None`` (default): no augmentation; right when the model's steady state is accurate or
         the controller has integral action of its own.
     mode : {"time_varying", "steady_state"}
-        See the module docstring. ``"steady_state"`` was ~800x cheaper per sample at ``n = 495``
-        and ~7x at ``n = 35``.
+        See the module docstring. ``"steady_state"`` is far cheaper per sample (timings:
+        ``docs/benchmarks.md``, "estimation").
     disturbance_noise : float, array_like, optional
         Random-walk covariance ``Q_d`` of the disturbance per sample. Default
         ``DEFAULT_DISTURBANCE_RATIO * diag(R)`` for ``"output"`` (the disturbance then settles
@@ -155,7 +155,7 @@ class LiftedKalmanFilter:
       In ``"steady_state"`` mode the gain for a pattern of finite entries ``s`` is
       ``K_s = P C_s' (C_s P C_s' + R_ss)^-1`` with ``P`` the steady-state prior covariance. This
       is the exact one-step correction from that prior, computed the first time a pattern
-      occurs (``O(n k^2 + k^3)`` for ``k`` finite entries, measured 0.6 ms at ``n = 495``)
+      occurs (``O(n k^2 + k^3)`` for ``k`` finite entries, a few times a cached update)
       and kept for the :data:`MAX_CACHED_PATTERNS` most recent patterns. The filter
       does not propagate the larger uncertainty that follows lost samples, so it is
       slightly overconfident right after a dropout; the time-varying mode is exact.

@@ -1,7 +1,7 @@
 """``koopmpc control``: drive the simulated arm to a pose with a saved model.
 
 The target is the steady pose of the noise-free arm under a chosen inlet command (the
-prototype trials of ``PLANT.md`` use ``u = (0.7, 0.45, 0.35)``). ``--controller lqr`` plays the
+controller trials of ``docs/plant.md`` use ``u = (0.7, 0.45, 0.35)``). ``--controller lqr`` plays the
 paper's open-loop LQR plan; ``--controller mpc`` closes the loop with MPC and the lifted Kalman
 filter (noisy markers, 10% of readings lost).
 """

@@ -75,7 +75,7 @@ __all__ = [
 #: steady-state window are the open-loop pose study's (DEFAULT_Q_PER_MM2, STEADY_WINDOW_S).
 DEFAULT_HORIZON = 30
 #: Command and command-change weights (per duty^2) that worked on the realistic arm: the
-#: prototype's values for the full delay model (PLANT.md, "Controller trials"), ten times the
+#: values for the full delay model (docs/plant.md, "Controller weights"), ten times the
 #: rate weight for modal reductions, whose larger prediction errors made the lighter weights
 #: unstable (``docs/closed_loop.md``).
 FULL_MODEL_WEIGHTS = (3e5, 1e5)
@@ -192,7 +192,7 @@ class RestStartFilter(LiftedKalmanFilter):
         Outputs at rest (mm); NaN entries unknown (those take the model's equilibrium).
     **kwargs
         Further :class:`~koopmpc.estimation.LiftedKalmanFilter` arguments (default mode
-        ``"steady_state"``: a fixed gain, ~0.3 ms per sample at ``n = 495``).
+        ``"steady_state"``: a fixed gain; timings in ``docs/benchmarks.md``).
     """
 
     def __init__(self, model: Any, process_noise: Any, measurement_noise: Any, *, rest_output: Any = None,
@@ -1204,11 +1204,11 @@ def _run_any(task: Any) -> Any:
 
 
 def _ablation_cases(keys: Sequence[str]) -> list[_Case]:
-    """The rows of the ablation: full model (PLANT.md's recipe and one change at a time), one reduced model."""
+    """The rows of the ablation: full model (docs/plant.md's weights, one change at a time), one reduced model."""
     E = EstimatorSettings
     cases = [
         _Case("no filter, no rate penalty (S = 0)", "full", E(kind="lift"), S=0.0),
-        _Case("no filter (PLANT.md's recipe)", "full", E(kind="lift")),
+        _Case("no filter, with rate penalty", "full", E(kind="lift")),
         _Case("Kalman filter, no disturbance estimate", "full", E(offset_free=False)),
         _Case("offset-free, slow disturbance (1e-4 mm^2/sample)", "full", E(disturbance_noise_mm2=1e-4)),
         _Case("final: offset-free, disturbance 0.1 mm^2/sample", "full", E()),

@@ -20,7 +20,7 @@ from koopmpc.experiments.poses import STEADY_WINDOW_S
 
 
 def _targets(summary: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
-    """The issue's targets per pose and model: mismatched CL <= OL / 5; nominal CL <= OL + 1 mm."""
+    """The study's targets per pose and model: mismatched CL <= OL / 5; nominal CL <= OL + 1 mm."""
     out: dict[str, Any] = {}
     for p, e in summary.items():
         for k in keys:

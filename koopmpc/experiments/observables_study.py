@@ -3,7 +3,7 @@
 One-step e_RMS on the verification half versus the number of training samples, for monomials
 of order 1..11 and for 0..10 delays, with the paper's metric and its robust companions
 (:class:`koopmpc.metrics.OneStepError`), plus a sweep over marker noise: the paper's metric
-divides by the motion of one sample, so marker noise dominates it (``PLANT.md``).
+divides by the motion of one sample, so marker noise dominates it (``docs/reproduction.md``, section 2).
 """
 
 from __future__ import annotations

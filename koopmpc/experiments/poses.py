@@ -21,7 +21,7 @@ Here:
   plan is rolled out on the model without bounds, its commands clipped to the valves' active
   region when sent (``clip="deploy"``); the variants of :data:`VARIANTS` change one of these.
 
-Found on the simulated arm (see the reproduction report): with the weights of PLANT.md (Q = 1 per
+Found on the simulated arm (see the reproduction report): with the weights of docs/plant.md (Q = 1 per
 mm^2, R = 10 per duty^2) the unconstrained LQR commands leave [0.3, 0.85] by far (duty cycles of
 -11 to 17 for the full model); clipping them *inside* the rollout turns the law into a chattering
 bang-bang plan that misses by more than the start error, while the paper's procedure (clip when
@@ -66,7 +66,7 @@ __all__ = [
 ]
 
 #: Output weight of the study, per mm^2 on every marker coordinate, and the command weight per
-#: duty^2 (PLANT.md, "Controller trials on the prototype": Q = 1 per mm^2, R = 10 gave 18-19% of
+#: duty^2 (docs/plant.md, "Controller weights": with Q = 1 per mm^2, R = 10 the full model came to 13-28% of
 #: the start error on the realistic arm; chosen once, not tuned per model or pose).
 DEFAULT_Q_PER_MM2 = 1.0
 DEFAULT_R_PER_DUTY2 = 10.0
@@ -1082,7 +1082,7 @@ def _report(
         f"{seconds:g} s without bounds, as the paper's input sequence was \"determined in simulation\", and the "
         "commands are clipped to the valves' active region [0.3, 0.85] when sent (exhausts 1 - u). Weights: Q = "
         f"{DEFAULT_Q_PER_MM2:g} per mm^2 on every marker coordinate, R = {DEFAULT_R_PER_DUTY2:g} per duty^2, "
-        "chosen once from the prototype trials in PLANT.md (a steady pose reached to 18-19% of its start error "
+        "chosen once (docs/plant.md, \"Controller weights\"; the table below shows what they reach "
         "with these weights), not tuned per model or pose. Error e(t) = RMS over the 15 markers of the distance "
         "to the target, on the arm's true (noise-free) markers; steady state = RMS of e over the last "
         f"{STEADY_WINDOW_S:g} s" + (f"; the paper's \"beyond {LATE_AFTER_S:g} s\" too" if late else "") + ". "
@@ -1196,7 +1196,7 @@ def _findings(main: Mapping[str, Mapping[str, PoseRun]]) -> str:
         )
     out.append(
         "Differences to the paper come from the plant (a simulated arm with valve play, supply fluctuation and "
-        "creep instead of the lab's prototype), the pose choice (by the criteria above, not by hand), the law "
+        "creep instead of the paper's physical arm), the pose choice (by the criteria above, not by hand), the law "
         "(the steady-state-corrected form; the literal one is in the second table) and the modes kept (ranked by "
         "mean |phi| over the training data as in the paper; an open-loop plan depends most on the model's steady "
         "state at the target, which the most powerful modes need not carry). An open-loop plan cannot correct "

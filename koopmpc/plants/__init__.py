@@ -1,4 +1,4 @@
-"""Plants: the simulated helical inertial soft arm (``PLANT.md``), needing the ``sim`` extra.
+"""Plants: the simulated helical inertial soft arm (``docs/plant.md``), needing the ``sim`` extra.
 
 Importing this package does not import MuJoCo; constructing a :class:`HelicalArm` does.
 """

@@ -1,4 +1,4 @@
-"""The simulated helical inertial soft arm (``PLANT.md``): MuJoCo physics, valves, markers.
+"""The simulated helical inertial soft arm (``docs/plant.md``): MuJoCo physics, valves, markers.
 
 One 30 Hz sample: the valve commands pass the valves' active region and their play, the
 pressure ODE ``dp/dt = a(u) (ps - p) - b(v) (p - pv)`` is solved exactly over the sample by
@@ -73,7 +73,7 @@ class HelicalArm:
     Inputs: ``u`` of shape (3,) are the inlet duty cycles, the exhausts get ``1 - u``; shape (6,)
     gives the three inlets then the three exhausts. Inlets are clipped to
     ``[duty_min, duty_max]`` = [0.3, 0.85] and exhausts to the mirrored ``[1 - duty_max,
-    1 - duty_min]`` = [0.15, 0.7], which is where the default coupling keeps them (PLANT.md's
+    1 - duty_min]`` = [0.15, 0.7], which is where the default coupling keeps them (the
     0 kPa at 0.3 and 200 kPa at 0.85 need the exhaust at 0.7 and 0.15). Clipping is the
     valves' physics, not an error.
 

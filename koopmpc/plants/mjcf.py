@@ -1,6 +1,6 @@
 """MJCF (MuJoCo XML) of the helical arm, generated from :class:`ArmParameters`.
 
-Layout (``PLANT.md``): the base is the world origin, the arm hangs along -z. Body ``seg{i}``
+Layout (``docs/plant.md``): the base is the world origin, the arm hangs along -z. Body ``seg{i}``
 (i = 0..14) spans arc length ``s = i h .. (i+1) h`` (``h = L / 15``); its frame sits at its top
 end, where its joint ``j{i}`` (hinges ``j{i}_bx``, ``j{i}_by`` bending, ``j{i}_tw`` twisting, in
 that order) connects it to its parent. Tendon ``muscle{j}`` runs through the sites ``t{j}_{k}``
@@ -9,7 +9,7 @@ at ``s = k h`` (k = 0..15; site 0 on the base, site k on the bottom end of segme
 sits on the muscle surface (``marker_radius_m`` off the axis) at ``s = (l + 1) L / 5``. Site
 ``tip`` is the axis point at ``s = L``; the tip mass hangs just below it.
 
-The muscle tension law of ``PLANT.md``
+The muscle tension law of ``docs/plant.md``
 
     F = k p (1 - contraction / c_max) + F_0 + d * (d length / dt),   0 <= F <= F_max,
     contraction = (l_0 - l) / l_0,

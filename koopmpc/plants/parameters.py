@@ -1,9 +1,9 @@
-"""Physical constants of the simulated helical inertial soft arm (``PLANT.md``), in one dataclass.
+"""Physical constants of the simulated helical inertial soft arm (``docs/plant.md``), in one dataclass.
 
-The defaults are the measured parameter set of ``PLANT.md``; :meth:`ArmParameters.clean` switches
+The defaults are the parameter set of ``docs/plant.md``; :meth:`ArmParameters.clean` switches
 the three imperfections off and :meth:`ArmParameters.mismatched` builds a plausibly wrong arm for
 robustness studies. The segment count and the integration step are part of the plant's
-definition (``PLANT.md``, "Sampling, integration"), so they are module constants, not fields.
+definition (``docs/plant.md``, "Sampling and integration"), so they are module constants, not fields.
 """
 
 from __future__ import annotations
