@@ -22,6 +22,16 @@ step. ``G = G_N (1_N (x) I_p)``: a constant target is the special case of equal 
 
 The sparse form keeps the states ``z_1..z_N`` as variables with the dynamics as equality rows;
 it is larger but its matrices are sparse and do not grow with ``N`` squared.
+
+The condensed form is the "dense form" of Korda and Mezić's Koopman MPC [1]_: with the lifted
+states eliminated, the QP has ``N m`` variables whatever the lifted dimension ``n``, and the
+lifted state enters only its linear term.
+
+References
+----------
+.. [1] M. Korda and I. Mezić, "Linear predictors for nonlinear dynamical systems: Koopman
+   operator meets model predictive control", *Automatica* 93 (2018), 149-160,
+   doi:10.1016/j.automatica.2018.03.046.
 """
 
 from __future__ import annotations
