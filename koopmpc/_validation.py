@@ -36,9 +36,12 @@ def as_array(
         A new float array (never a view of the caller's data).
     """
     try:
-        arr = np.array(value, dtype=dtype, copy=True)
+        complex_in = dtype is float and np.iscomplexobj(value)
+        arr = None if complex_in else np.array(value, dtype=dtype, copy=True)
     except (TypeError, ValueError) as exc:
         raise KoopmpcError(f"{name} must be numeric array-like, got {type(value).__name__}") from exc
+    if arr is None:
+        raise KoopmpcError(f"{name} must be real, got complex values (the imaginary part would be lost)")
     if ndim is not None:
         allowed = (ndim,) if isinstance(ndim, int) else tuple(ndim)
         if arr.ndim not in allowed:

@@ -60,6 +60,8 @@ def add_bench_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--blas-threads", type=int, default=None, metavar="N",
                         help="run every benchmark with N BLAS threads (1 on a shared or busy machine)")
     parser.add_argument("--list", action="store_true", help="list the available benchmarks and exit")
+    parser.add_argument("--force", action="store_true",
+                        help="overwrite results.json and results.md that exist in --out from an earlier run")
 
 
 def add_bench_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -76,9 +78,13 @@ def run_bench(args: argparse.Namespace) -> int:
     Raises
     ------
     KoopmpcError
-        If the suite is not found (the CLI prints it and exits with status 2).
+        If the suite is not found, or ``--out`` holds results of an earlier run and ``--force``
+        is not given (the CLI prints it and exits with status 2).
     """
     root = find_suite(getattr(args, "repo", None))
+    outputs = getattr(args, "outputs", None)  # the checked --out of `koopmpc bench` (koopmpc.cli)
+    if outputs is not None:
+        outputs.check_all(["results.json", "results.md"])
     if str(root) not in sys.path:
         sys.path.insert(0, str(root))
     from benchmarks import harness

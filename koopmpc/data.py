@@ -11,11 +11,14 @@ from __future__ import annotations
 import csv
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from koopmpc._loaders import field_array, field_float, field_int, field_str, field_str_list, read_npz, where
 from koopmpc._validation import as_array, positive_float
 from koopmpc.errors import KoopmpcError, ModelFileError
+from koopmpc.files import atomic_open, savez_atomic
 
 DATASET_FORMAT_VERSION = 1
 
@@ -266,7 +269,11 @@ class Dataset:
 
     # ------------------------------------------------------------------ files
     def save(self, path: str | Path) -> Path:
-        """Write the dataset to an NPZ file (no pickle). Returns the path written."""
+        """Write the dataset to an NPZ file (no pickle), atomically. Returns the path written.
+
+        The file is written beside ``path`` and moved over it only when complete, so a failure
+        (e.g. a full disk) leaves any previous file intact (see :mod:`koopmpc.files`).
+        """
         path = Path(path)
         arrays: dict[str, np.ndarray] = {
             "format": np.array("koopmpc.Dataset"),
@@ -281,9 +288,7 @@ class Dataset:
         for i, (y, u) in enumerate(self._episodes):
             arrays[f"y_{i}"] = y
             arrays[f"u_{i}"] = u
-        with open(path, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        return path
+        return savez_atomic(path, **arrays)
 
     @classmethod
     def load(cls, path: str | Path) -> Dataset:
@@ -292,48 +297,54 @@ class Dataset:
         Raises
         ------
         ModelFileError
-            If the file is missing, not a koopmpc dataset, of another format version, or
-            inconsistent.
+            If the file is missing, unreadable or truncated, not a koopmpc dataset, of another
+            format version, or any field has the wrong type, shape or value (the message names
+            the file and the field).
         """
         path = Path(path)
-        if not path.is_file():
-            raise ModelFileError(f"path {str(path)!r} is not a file")
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                files = dict(npz.items())
-        except Exception as exc:
-            raise ModelFileError(f"path {str(path)!r} is not a readable NPZ file: {exc}") from exc
-        if str(files.get("format", "")) != "koopmpc.Dataset":
-            raise ModelFileError(f"path {str(path)!r} is not a koopmpc Dataset file")
-        version = int(files.get("format_version", -1))
+        files = read_npz(path, "koopmpc Dataset")
+        if field_str(files, "format", path, default="") != "koopmpc.Dataset":
+            raise ModelFileError(f"{where(path)} is not a koopmpc Dataset file (no format 'koopmpc.Dataset')")
+        version = field_int(files, "format_version", path)
         if version != DATASET_FORMAT_VERSION:
             raise ModelFileError(
-                f"path {str(path)!r} has dataset format version {version}; this koopmpc reads "
+                f"{where(path)} has dataset format version {version}; this koopmpc reads "
                 f"version {DATASET_FORMAT_VERSION}"
             )
+        dt = field_float(files, "dt", path, positive=True)
+        n = field_int(files, "n_episodes", path, minimum=1, maximum=len(files))
+        episodes = [
+            (field_array(files, f"y_{i}", path, ndim=(1, 2), allow_nan=True),
+             field_array(files, f"u_{i}", path, ndim=(1, 2)))
+            for i in range(n)
+        ]
+        names = [field_str_list(files, key, path) if key in files else None for key in ("output_names", "input_names")]
         try:
-            n = int(files["n_episodes"])
-            episodes = [(files[f"y_{i}"], files[f"u_{i}"]) for i in range(n)]
-            out_names = tuple(map(str, files["output_names"])) if "output_names" in files else None
-            in_names = tuple(map(str, files["input_names"])) if "input_names" in files else None
-            return cls._from_episodes(episodes, float(files["dt"]), out_names, in_names)
-        except KeyError as exc:
-            raise ModelFileError(f"path {str(path)!r} lacks the entry {exc}") from exc
+            return cls._from_episodes(episodes, dt, *names)
         except KoopmpcError as exc:
-            raise ModelFileError(f"path {str(path)!r} holds an invalid dataset: {exc}") from exc
+            raise ModelFileError(f"{where(path)} holds an invalid dataset: {exc}") from exc
 
     def to_csv(self, path: str | Path) -> Path:
-        """Write a CSV with columns ``episode, t_s``, the outputs, then the inputs."""
+        """Write a CSV with columns ``episode, t_s``, the outputs, then the inputs (atomically).
+
+        Every number is written at full precision (``repr``), so :meth:`from_csv` with
+        ``time_column="t_s", episode_column="episode"`` gives back exactly this dataset, ``dt``
+        included.
+        """
         path = Path(path)
         out_names = self._output_names or tuple(f"y{i}" for i in range(self.n_outputs))
         in_names = self._input_names or tuple(f"u{i}" for i in range(self.n_inputs))
-        with open(path, "w", newline="") as fh:
+        header = ["episode", "t_s", *out_names, *in_names]
+        dups = sorted({h for h in header if header.count(h) > 1})
+        if dups:
+            raise KoopmpcError(f"column names must be unique in a CSV file, got duplicates {dups}")
+        with atomic_open(path, "w", newline="") as fh:
             writer = csv.writer(fh)
-            writer.writerow(["episode", "t_s", *out_names, *in_names])
+            writer.writerow(header)
             for e, (y, u) in enumerate(self._episodes):
                 t = np.arange(y.shape[0]) * self._dt
                 for k in range(y.shape[0]):
-                    writer.writerow([e, f"{t[k]:.6f}", *map(repr, y[k].tolist()), *map(repr, u[k].tolist())])
+                    writer.writerow([e, repr(float(t[k])), *map(repr, y[k].tolist()), *map(repr, u[k].tolist())])
         return path
 
     @classmethod
@@ -369,54 +380,46 @@ class Dataset:
         Dataset
         """
         path = Path(path)
-        if not path.is_file():
-            raise KoopmpcError(f"path {str(path)!r} is not a file")
-        with open(path, newline="") as fh:
-            reader = csv.reader(fh)
-            try:
-                header = [h.strip() for h in next(reader)]
-            except StopIteration as exc:
-                raise KoopmpcError(f"path {str(path)!r} is empty; expected a header row") from exc
-            rows = [r for r in reader if r]
-        index = {name: i for i, name in enumerate(header)}
-        wanted = list(output_columns) + list(input_columns)
-        for extra in (time_column, episode_column):
-            if extra is not None:
-                wanted.append(extra)
-        missing = [c for c in wanted if c not in index]
-        if missing:
-            raise KoopmpcError(f"columns {missing} not found in {str(path)!r}; its columns are {header}")
         if not output_columns or not input_columns:
             raise KoopmpcError("output_columns and input_columns must each name at least one column")
+        header, rows = _read_csv(path)
+        wanted = list(output_columns) + list(input_columns)
+        wanted += [c for c in (time_column, episode_column) if c is not None]
+        dups = sorted({c for c in wanted if header.count(c) > 1})
+        if dups:
+            raise ModelFileError(f"{where(path)} has the columns {dups} more than once; which to use is ambiguous")
+        missing = [c for c in wanted if c not in header]
+        if missing:
+            raise KoopmpcError(f"columns {missing} not found in {where(path)}; its columns are {header}")
 
         def column(name: str) -> np.ndarray:
-            j = index[name]
-            try:
-                return np.array([float(r[j]) if r[j].strip() else np.nan for r in rows])
-            except (ValueError, IndexError) as exc:
-                raise KoopmpcError(f"column {name!r} of {str(path)!r} holds a non-numeric value") from exc
+            j = header.index(name)
+            out = np.empty(len(rows))
+            for i, r in enumerate(rows):
+                try:
+                    out[i] = float(r[j]) if r[j].strip() else np.nan
+                except (ValueError, IndexError) as exc:
+                    cell = "is missing" if j >= len(r) else f"holds {r[j][:40]!r}"
+                    raise ModelFileError(f"{where(path, name)}: row {i + 2} {cell}, not a number") from exc
+            return out
 
         y = np.column_stack([column(c) for c in output_columns])
         u = np.column_stack([column(c) for c in input_columns])
+        bounds = [0, len(rows)]
+        if episode_column is not None:
+            ep = column(episode_column)
+            if not np.isfinite(ep).all():
+                raise ModelFileError(f"{where(path, episode_column)} has an empty or non-finite cell")
+            bounds = [0, *(np.flatnonzero(np.diff(ep) != 0) + 1).tolist(), len(ep)]
         if dt is None:
             if time_column is None:
                 raise KoopmpcError("give dt (seconds) or time_column to read a CSV")
-            t = column(time_column)
-            steps = np.diff(t)
-            if episode_column is not None:
-                steps = steps[np.diff(column(episode_column)) == 0]
-            if steps.size == 0:
-                raise KoopmpcError(f"time_column {time_column!r} needs at least two samples to infer dt")
-            dt = float(np.median(steps))
-            if dt <= 0 or np.max(np.abs(steps - dt)) > 0.01 * dt:
-                raise KoopmpcError(f"time_column {time_column!r} is not uniformly sampled (median step {dt:g} s)")
-        if episode_column is None:
-            return cls(y, u, dt, output_names=output_columns, input_names=input_columns)
-        ep = column(episode_column)
-        cuts = np.flatnonzero(np.diff(ep) != 0) + 1
-        bounds = [0, *cuts.tolist(), len(ep)]
-        episodes = [(y[a:b], u[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
-        return cls._from_episodes(episodes, dt, tuple(output_columns), tuple(input_columns))
+            dt = _infer_dt(column(time_column), bounds, where(path, time_column))
+        try:
+            episodes = [(y[a:b], u[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+            return cls._from_episodes(episodes, dt, tuple(output_columns), tuple(input_columns))
+        except KoopmpcError as exc:
+            raise ModelFileError(f"{where(path)} holds an invalid dataset: {exc}") from exc
 
     @classmethod
     def from_mat(
@@ -443,37 +446,97 @@ class Dataset:
 
         path = Path(path)
         if not path.is_file():
-            raise KoopmpcError(f"path {str(path)!r} is not a file")
+            raise ModelFileError(f"{where(path)} does not exist or is not a file")
         try:
             mat = scipy.io.loadmat(path, squeeze_me=False, struct_as_record=False)
-        except Exception as exc:
-            raise KoopmpcError(f"path {str(path)!r} is not a readable .mat file: {exc}") from exc
+        except Exception as exc:  # scipy raises ValueError, TypeError, OSError, zlib errors, ... on damage
+            raise ModelFileError(f"{where(path)} is not a readable .mat file ({type(exc).__name__})") from exc
+        variables = sorted(k for k in mat if not k.startswith("__"))
+
+        def var(key: str) -> Any:
+            if key not in mat:
+                raise ModelFileError(f"{where(path)} has no variable {key!r}; its variables are {variables}")
+            return mat[key]
+
+        def real(value: Any, key: str) -> np.ndarray:
+            if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiub" or value.ndim > 2:
+                raise ModelFileError(f"{where(path, key)} must be a real numeric matrix, got "
+                                     f"{getattr(value, 'dtype', type(value).__name__)}")
+            return value
+
         if dt is None:
-            if dt_key not in mat:
-                raise KoopmpcError(f"no variable {dt_key!r} in {str(path)!r}; pass dt (seconds)")
-            dt = float(np.asarray(mat[dt_key]).ravel()[0])
+            dt_arr = real(var(dt_key), dt_key)
+            if dt_arr.size != 1:
+                raise ModelFileError(f"{where(path, dt_key)} must be one number, got shape {dt_arr.shape}; or pass dt")
+            dt = float(dt_arr.ravel()[0])
         pairs: list[tuple[np.ndarray, np.ndarray]] = []
         if episodes_key is not None:
-            if episodes_key not in mat:
-                raise KoopmpcError(f"no variable {episodes_key!r} in {str(path)!r}")
-            for rec in np.asarray(mat[episodes_key]).ravel():
-                pairs.append((np.asarray(getattr(rec, y_key), float), np.asarray(getattr(rec, u_key), float)))
+            for i, rec in enumerate(np.asarray(var(episodes_key)).ravel()):
+                if not all(hasattr(rec, k) for k in (y_key, u_key)):
+                    raise ModelFileError(f"{where(path, episodes_key)}[{i}] lacks the fields {y_key!r} and {u_key!r}")
+                pairs.append((real(getattr(rec, y_key), f"{episodes_key}[{i}].{y_key}"),
+                              real(getattr(rec, u_key), f"{episodes_key}[{i}].{u_key}")))
         else:
-            for key in (y_key, u_key):
-                if key not in mat:
-                    raise KoopmpcError(f"no variable {key!r} in {str(path)!r}; its variables are "
-                                       f"{sorted(k for k in mat if not k.startswith('__'))}")
-            ys, us = mat[y_key], mat[u_key]
+            ys, us = var(y_key), var(u_key)
             if ys.dtype == object:
                 ys_l, us_l = list(ys.ravel()), list(np.asarray(us).ravel())
                 if len(ys_l) != len(us_l):
-                    raise KoopmpcError(f"{y_key!r} has {len(ys_l)} episodes but {u_key!r} has {len(us_l)}")
-                pairs = [(np.asarray(a, float), np.asarray(b, float)) for a, b in zip(ys_l, us_l)]
+                    raise ModelFileError(f"{where(path)}: {y_key!r} has {len(ys_l)} episodes but {u_key!r} "
+                                         f"has {len(us_l)}")
+                pairs = [(real(a, f"{y_key}{{{i}}}"), real(b, f"{u_key}{{{i}}}"))
+                         for i, (a, b) in enumerate(zip(ys_l, us_l))]
             else:
-                pairs = [(np.asarray(ys, float), np.asarray(us, float))]
+                pairs = [(real(ys, y_key), real(us, u_key))]
         if not pairs:
-            raise KoopmpcError(f"{str(path)!r} holds no episodes")
-        return cls._from_episodes(pairs, dt, None, None)
+            raise ModelFileError(f"{where(path)} holds no episodes")
+        try:
+            return cls._from_episodes(pairs, dt, None, None)
+        except KoopmpcError as exc:
+            raise ModelFileError(f"{where(path)} holds an invalid dataset: {exc}") from exc
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
+    """Header (stripped names) and non-empty rows of a UTF-8 CSV file."""
+    if not path.is_file():
+        raise ModelFileError(f"{where(path)} does not exist or is not a file")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            reader = csv.reader(fh)
+            header = next(reader, None)
+            rows = [r for r in reader if r]
+    except UnicodeDecodeError as exc:
+        raise ModelFileError(f"{where(path)} is not UTF-8 text (byte {exc.start} cannot be decoded)") from exc
+    except csv.Error as exc:
+        raise ModelFileError(f"{where(path)} is not a readable CSV file: {exc}") from exc
+    except OSError as exc:
+        raise ModelFileError(f"{where(path)} cannot be read: {exc.strerror or exc}") from exc
+    if header is None:
+        raise ModelFileError(f"{where(path)} is empty; expected a header row")
+    return [h.strip() for h in header], rows
+
+
+def _infer_dt(t: np.ndarray, bounds: list[int], name: str) -> float:
+    """Sample period from a time column, exact when the column is ``t0 + k dt`` to the last bit."""
+    if not np.isfinite(t).all():
+        raise ModelFileError(f"{name} has an empty or non-finite cell")
+    segments = [t[a:b] for a, b in zip(bounds[:-1], bounds[1:])]
+    steps = np.concatenate([np.diff(seg) for seg in segments])
+    if steps.size == 0:
+        raise ModelFileError(f"{name} needs at least two samples in an episode to infer dt")
+    dt = float(np.median(steps))
+    if not dt > 0 or np.max(np.abs(steps - dt)) > 0.01 * dt:
+        raise ModelFileError(f"{name} is not uniformly increasing (median step {dt:g} s)")
+    # to_csv writes t_k = k * dt at full precision: find the dt that reproduces every cell exactly
+    longest = max(segments, key=len)
+    guess = (longest[-1] - longest[0]) / (len(longest) - 1)
+    candidates, up, down = [float(guess), dt], guess, guess
+    for _ in range(3):
+        up, down = np.nextafter(up, np.inf), np.nextafter(down, -np.inf)
+        candidates += [float(up), float(down)]
+    for c in candidates:
+        if all(np.array_equal(seg[0] + np.arange(len(seg)) * c, seg) for seg in segments):
+            return float(c)
+    return dt
 
 
 def _names(names: Sequence[str] | None, count: int, arg: str) -> tuple[str, ...] | None:

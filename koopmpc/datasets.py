@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import metadata
@@ -23,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from koopmpc._validation import positive_float
+from koopmpc._memory import check_allocation
+from koopmpc._validation import positive_float, positive_int
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, ModelFileError
 from koopmpc.plants.helical_arm import HelicalArm
@@ -103,10 +103,14 @@ def paper_dataset(
         ``u`` (T, 3) inlet duty cycles (exhausts ``1 - u``), ``dt = 1/30`` s.
     """
     duration_s = positive_float(duration_s, "duration_s")
+    seed = positive_int(seed, "seed", minimum=0)
     params = params or ArmParameters()
     n_half = round(duration_s / 2.0 / SAMPLE_PERIOD_S)
     if n_half < 2:
         raise KoopmpcError(f"duration_s must give at least 2 samples per regime, got {duration_s} s")
+    # inputs, markers and their copies while joining chunks: about 3 (3 + 45) floats per sample
+    check_allocation(2.0 * n_half * 3 * (N_MUSCLES + 45) * 8, f"simulating {duration_s:g} s of arm data",
+                     "choose a shorter duration")
     record = {
         "recipe": "paper_dataset",
         "recipe_version": DATASET_RECIPE_VERSION,
@@ -153,9 +157,7 @@ def paper_dataset(
     data = Dataset.concat(episodes)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-        data.save(tmp)
-        os.replace(tmp, path)
+        data.save(path)  # atomic: concurrent readers see the old file or the whole new one
     return data
 
 

@@ -17,7 +17,14 @@ class KoopmpcError(ValueError):
 
 
 class ModelFileError(KoopmpcError):
-    """A model or dataset file is missing, corrupt, tampered with or of another version."""
+    """A model, dataset or result file is missing, corrupt, altered or of another version.
+
+    The message names the file and, when one is at fault, the field.
+    """
+
+
+class ResourceError(KoopmpcError, MemoryError):
+    """A requested size cannot be held in memory (checked before allocating, with the sizes)."""
 
 
 class MissingExtraError(KoopmpcError, ImportError):

@@ -212,6 +212,7 @@ class OutputFolder:
         self.force = bool(force)
         self.inputs = [Path(p) for p in inputs if p is not None]
         self._claimed: set[Path] = set()
+        self._created: list[Path] = []
 
     def prepare(self) -> OutputFolder:
         """Create the folder and check that files can be written in it; returns ``self``.
@@ -224,8 +225,10 @@ class OutputFolder:
         for parent in [self.root, *self.root.parents]:
             if parent.exists() and not parent.is_dir():
                 raise KoopmpcError(f"--out {str(self.root)!r}: {str(parent)!r} is a file, not a folder")
+        missing = [p for p in [self.root, *self.root.parents] if not p.exists()]
         try:
             self.root.mkdir(parents=True, exist_ok=True)
+            self._created = missing
             fd, tmp = _temp_path(self.root / "write-test")
             os.close(fd)
             tmp.unlink()
@@ -260,6 +263,12 @@ class OutputFolder:
                 raise OutputExistsError(f"{str(path)!r} is a folder; it cannot be overwritten by a file")
         self._claimed.add(key)
         return path
+
+    def discard_if_empty(self) -> None:
+        """Remove the folders :meth:`prepare` created if they are still empty (after a failed run)."""
+        for folder in self._created:
+            with contextlib.suppress(OSError):
+                folder.rmdir()  # only succeeds when empty
 
     def check_all(self, names: Iterable[str | Path]) -> None:
         """Claim every name now, so a refusal comes before any expensive work."""

@@ -28,8 +28,9 @@ import numpy as np
 
 from koopmpc._validation import as_array, check_shape, positive_float, positive_int
 from koopmpc.errors import KoopmpcError
+from koopmpc.files import atomic_open, savez_atomic
 
-__all__ = ["LoopResult", "run_closed_loop", "run_open_loop"]
+__all__ = ["LoopResult", "run_closed_loop", "run_controller", "run_open_loop"]
 
 
 @dataclass
@@ -182,28 +183,24 @@ class LoopResult:
         return out
 
     def to_npz(self, path: str | Path) -> Path:
-        """Write every array (and the statuses as text) to an NPZ file, without pickle; returns the path."""
-        path = Path(path)
+        """Write every array (and the statuses as text) to an NPZ file, without pickle, atomically; returns the path."""
         arrays = self._arrays()
         arrays["status"] = np.array([_status_text(s) for s in self.status], dtype=str)
-        with open(path, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
-        return path
+        return savez_atomic(path, **arrays)
 
     @classmethod
     def from_npz(cls, path: str | Path) -> LoopResult:
-        """Read a file written by :meth:`to_npz` (statuses come back as their text)."""
-        path = Path(path)
-        if not path.is_file():
-            raise KoopmpcError(f"path {str(path)!r} is not a file")
-        with np.load(path, allow_pickle=False) as npz:
-            files = dict(npz.items())
-        try:
-            status = [str(s) for s in files.pop("status", np.zeros(0, dtype=str))]
-            dt = float(files.pop("dt"))
-            return cls(dt=dt, status=status, **files)
-        except (KeyError, TypeError) as exc:
-            raise KoopmpcError(f"path {str(path)!r} is not a koopmpc loop result: {exc}") from exc
+        """Read a file written by :meth:`to_npz` (statuses come back as their text).
+
+        Raises
+        ------
+        ModelFileError
+            If the file is missing, unreadable or truncated, or a field is missing, unknown, or of
+            the wrong type or shape (the message names the file and the field).
+        """
+        from koopmpc._loaders import loop_result_fields
+
+        return cls(**loop_result_fields(Path(path)))
 
     def to_csv(self, path: str | Path) -> Path:
         """One row per sample: ``t``, outputs, references, true outputs, disturbances, commands, valves,
@@ -235,7 +232,7 @@ class LoopResult:
             ]
         table = np.hstack([arr for _, arr in columns])
         status = [_status_text(s) for s in self.status] + [""] * (n - len(self.status))
-        with open(path, "w", newline="") as fh:
+        with atomic_open(path, "w", newline="") as fh:
             writer = csv.writer(fh)
             writer.writerow([*header, "status"])
             for i in range(n):
@@ -353,6 +350,94 @@ def run_closed_loop(
         rec.step(k, u, plant_in, status, t1 - t0, t3 - t2)
         rec.sample(k + 1, y, estimator)
     return rec.result(dt, ref_rows)
+
+
+def run_controller(
+    plant: Any,
+    controller: Any,
+    y_ref: Any,
+    steps: int,
+    *,
+    warmup_steps: int = 0,
+    u0: Any = None,
+    preview: bool = True,
+    progress: bool = False,
+) -> LoopResult:
+    """Run ``steps`` samples of a :class:`~koopmpc.control.KoopmanController` on a plant.
+
+    The plant is reset and held at ``u0`` for ``warmup_steps`` samples; the controller is reset
+    with those measurements but the newest (``u_history`` = ``u0``), and every sample then
+    takes the newest measurement and returns the command: ``u_k = controller.step(y_k, ref)``,
+    ``y_{k+1} = plant.step(input_map.plant_inputs(u_k))``.
+
+    Parameters
+    ----------
+    plant : object
+        As in :func:`run_closed_loop`.
+    controller : KoopmanController
+        Anything with ``reset(y_history, u_history)``, ``step(y, y_ref) -> u``, ``input_map``,
+        ``horizon`` and ``status`` (its ``estimate`` and ``disturbance`` are recorded).
+    y_ref : array_like of shape (p,), (steps, p) or (steps + 1, p), or callable
+        Target: constant, one row per sample, or a function of time (s, ``t = 0`` at the first
+        controlled sample).
+    steps : int
+    warmup_steps : int
+        Samples at ``u0`` before control starts (fill a delay window with real measurements).
+    u0 : array_like of shape (m,), optional
+        Command held before control; default the input map's lower bound.
+    preview : bool
+        Give a trajectory's next ``horizon`` rows to the controller (reference preview), or only
+        the current row.
+    progress : bool
+        Show a tqdm progress bar.
+
+    Returns
+    -------
+    LoopResult
+        ``step_time_s`` is the controller's whole step (filter + MPC), split into
+        ``estimator_time_s`` and ``controller_time_s``.
+    """
+    steps = positive_int(steps, "steps")
+    warmup_steps = positive_int(warmup_steps, "warmup_steps", minimum=0)
+    dt = positive_float(getattr(plant, "dt", None), "plant.dt")
+    im = controller.input_map
+    u0 = im.lower if u0 is None else as_array(u0, "u0", ndim=1)
+    y0 = _measurement(plant.reset(), "plant.reset()")
+    p = y0.shape[0]
+    history = [y0]
+    for _ in range(warmup_steps):
+        history.append(_measurement(plant.step(im.plant_inputs(u0)), "plant.step()"))
+    ref_rows = _reference(y_ref, steps, p, dt)
+    start = history[:-1] or history[:1]
+    controller.reset(np.vstack(start), np.tile(u0, (len(start), 1)), u_held=u0)
+    N = int(getattr(controller, "horizon", 1))
+    moving = not np.all(ref_rows == ref_rows[:1])
+    rec = _Recorder(steps, p, im.n_variables, im.n_plant_inputs, plant, estimate=False)
+    z_hat, d_hat = [], []
+    y = history[-1]
+    rec.sample(0, y, None)
+    iterator = range(steps)
+    if progress:
+        from tqdm.auto import tqdm
+
+        iterator = tqdm(iterator, desc="closed loop", unit="step")
+    for k in iterator:
+        ref = ref_rows[k + 1 : k + 1 + N] if (preview and moving) else ref_rows[k]
+        if preview and moving and ref.shape[0] == 0:
+            ref = ref_rows[-1]
+        u = controller.step(y, ref)
+        st = controller.status
+        z_hat.append(np.asarray(st.estimate, dtype=float))
+        if st.disturbance is not None:
+            d_hat.append(np.asarray(st.disturbance, dtype=float))
+        plant_in = im.plant_inputs(u)
+        y = _measurement(plant.step(plant_in), "plant.step()")
+        rec.step(k, u, plant_in, st, st.mpc_time_s, st.estimator_time_s)
+        rec.sample(k + 1, y, None)
+    res = rec.result(dt, ref_rows)
+    res.z_hat = np.array(z_hat) if z_hat else None
+    res.disturbance_hat = np.array(d_hat) if d_hat else None
+    return res
 
 
 def run_open_loop(

@@ -30,6 +30,7 @@ from koopmpc.data import Dataset
 from koopmpc.errors import NumericalWarning
 from koopmpc.experiments.observables_study import add_marker_noise, run_observables_study
 from koopmpc.experiments.reconstruction import run_reconstruction
+from koopmpc.files import write_bytes_atomic, write_text_atomic
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays
 
@@ -403,7 +404,7 @@ def run_reproduction(
     ctx.summary["step_runtime_s"] = timings
     ctx.summary["config"] = to_jsonable(asdict(config))
     ctx.summary["figures"] = ctx.figures
-    (out / "summary.json").write_text(json.dumps(to_jsonable(ctx.summary), indent=2))
+    write_text_atomic(out / "summary.json", json.dumps(to_jsonable(ctx.summary), indent=2))
     header = (
         "# koopmpc reproduction of Haggerty et al., *Modeling, Reduction, and Control of a Helically "
         "Actuated Inertial Soft Robotic Arm via the Koopman Operator*\n\n"
@@ -411,7 +412,7 @@ def run_reproduction(
         f"{ctx.summary['runtime_s']:.0f} s on this machine. Every number below was measured in this run; "
         "`summary.json` holds them in machine-readable form.\n"
     )
-    (out / "report.md").write_text(header + "\n" + "\n".join(ctx.report))
+    write_text_atomic(out / "report.md", header + "\n" + "\n".join(ctx.report))
     return ctx.summary
 
 
@@ -422,18 +423,17 @@ def export_report(out: str | Path, docs_dir: str | Path, *, command: str) -> Pat
     with the command that produced it.
     """
     import re
-    import shutil
 
     out, docs_dir = Path(out), Path(docs_dir)
     img = docs_dir / "img" / "reproduction"
     img.mkdir(parents=True, exist_ok=True)
     for png in out.glob("*.png"):
-        shutil.copy2(png, img / png.name)
+        write_bytes_atomic(img / png.name, png.read_bytes())
     text = (out / "report.md").read_text()
     text = re.sub(r"\]\(([^)/]+\.png)\)", r"](img/reproduction/\1)", text)
     lines = text.splitlines()
     lines.insert(1, f"\nThis page was written by `{command}` (the run's own `report.md`, figures copied "
                     "beside it); run the same command to regenerate it.\n")
     page = docs_dir / "reproduction.md"
-    page.write_text("\n".join(lines) + "\n")
+    write_text_atomic(page, "\n".join(lines) + "\n")
     return page

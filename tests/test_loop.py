@@ -116,7 +116,8 @@ def test_open_loop_plays_sequence_like_the_model(square_system):
 def test_closed_loop_records_everything(square_system):
     model = square_system
     plant = LinearPlant(model.A, model.B, model.C, noise=0.01, dropout=0.2, seed=1)
-    im = InputMap.valves(n_muscles=2, lower=-0.5, upper=0.5)
+    # the valve coupling [u, 1 - u] on a box around 0 (InputMap.valves itself keeps duty cycles in [0, 1])
+    im = InputMap([-0.5, -0.5], [0.5, 0.5], plant_matrix=np.vstack([np.eye(2), -np.eye(2)]), plant_offset=[0, 0, 1, 1])
     ctrl = TargetLQR(model)
     steps = 40
     res = run_closed_loop(plant, ctrl, _filter(model), np.array([0.3, -0.2]), steps, input_map=im)

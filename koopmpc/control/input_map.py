@@ -148,6 +148,13 @@ class InputMap:
         """
         m = positive_int(n_muscles, "n_muscles")
         base = cls.box(lower, upper, n_inputs=m)
+        outside = np.flatnonzero((base.lower < 0.0) | (base.upper > 1.0))
+        if outside.size:
+            i = int(outside[0])
+            raise KoopmpcError(
+                f"valve duty-cycle bounds must lie in [0, 1] (the exhaust is driven with 1 - u), got "
+                f"lower[{i}] = {base.lower[i]:g}, upper[{i}] = {base.upper[i]:g}"
+            )
         P = np.vstack([np.eye(m), -np.eye(m)]) + 0.0  # + 0.0 turns -0.0 into 0.0
         p0 = np.concatenate([np.zeros(m), np.ones(m)])
         return cls(base.lower, base.upper, plant_matrix=P, plant_offset=p0, name="valves")
@@ -246,6 +253,25 @@ class InputMap:
         numpy.ndarray, same shape as ``u``, within ``[lower, upper]`` exactly.
         """
         return np.clip(self._commands(u), self._lower, self._upper)
+
+    def require_within(self, u: Any, name: str = "u", tol: float = 1e-9) -> np.ndarray:
+        """``u`` as an array, after checking that it lies within the bounds (widened by ``tol``).
+
+        Raises
+        ------
+        KoopmpcError
+            Naming the first entry outside the bounds.
+        """
+        arr = self._commands(u, name)
+        out = np.flatnonzero(((arr < self._lower - tol) | (arr > self._upper + tol)).reshape(-1, self.n_variables)
+                             .any(axis=0))
+        if out.size:
+            j = int(out[0])
+            raise KoopmpcError(
+                f"{name} must lie within the input bounds: entry {j} is outside "
+                f"[{self._lower[j]:g}, {self._upper[j]:g}] (got {np.asarray(arr)[..., j].tolist()})"
+            )
+        return arr
 
     def contains(self, u: Any, tol: float = 1e-9) -> bool:
         """Whether every row of ``u`` lies within the bounds widened by ``tol``."""

@@ -238,7 +238,8 @@ class MPC:
 
         # steady-state targets are affine in the tracked output: u_ref = u_ref0 + K_u y_t (probed once)
         self._targets = SteadyStateSolver(model, input_map=input_map)
-        self._fixed_u_ref = None if u_ref is None else self._check_vector(u_ref, m, "u_ref")
+        self._fixed_u_ref = None if u_ref is None else input_map.require_within(self._check_vector(u_ref, m, "u_ref"),
+                                                                                  "u_ref")
         P = self._terminal_weight(terminal_cost, A, Bu, C, n)
         u_ref0, K_u, z_ref0, K_z = self._target_maps(P is not None)
 
@@ -425,8 +426,11 @@ class MPC:
     # ------------------------------------------------------------------ solving
     @staticmethod
     def _vector(value: Any, size: int, name: str) -> np.ndarray:
-        """A finite float vector of shape ``(size,)`` (fast path for the control loop)."""
-        arr = np.asarray(value, dtype=float)
+        """A finite real float vector of shape ``(size,)`` (fast path for the control loop)."""
+        arr = np.asarray(value)
+        if arr.dtype.kind == "c":
+            raise KoopmpcError(f"{name} must be real, got complex values (the imaginary part would be lost)")
+        arr = np.asarray(arr, dtype=float)
         if arr.shape != (size,):
             raise KoopmpcError(f"{name} must have shape ({size},), got {arr.shape}")
         if not math.isfinite(arr.dot(arr)):  # NaN or inf somewhere (or an overflow: checked exactly)

@@ -17,6 +17,7 @@ import numpy as np
 from koopmpc._json import to_jsonable
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
+from koopmpc.files import write_json_atomic
 from koopmpc.model import KoopmanModel
 
 
@@ -61,8 +62,10 @@ def run_control_command(args: argparse.Namespace) -> int:
                    "start_error_mm": run.start_error_mm, "bound_violations": run.bound_violations,
                    "solver_fallbacks": run.n_fallbacks}
     summary.update(model=str(model), target_u=list(args.target_u), seconds=args.seconds)
-    fig = plot_control_run(run, args.out / f"control_{args.controller}.png", y_ref)
-    (args.out / f"control_{args.controller}.json").write_text(json.dumps(to_jsonable(summary), indent=2))
+    outputs = getattr(args, "outputs", None)  # koopmpc.cli's checked --out (refuses old files)
+    png, js = (f"control_{args.controller}.{ext}" for ext in ("png", "json"))
+    fig = plot_control_run(run, outputs.claim(png) if outputs else args.out / png, y_ref)
+    write_json_atomic(outputs.claim(js) if outputs else args.out / js, summary)
     print(json.dumps(to_jsonable(summary), indent=2))
     print(f"wrote {fig}")
     return 0

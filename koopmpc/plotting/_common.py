@@ -24,9 +24,13 @@ def pyplot() -> Any:
 
 
 def save_figure(fig: Any, path: str | Path, *, dpi: int = 130) -> Path:
-    """Save ``fig`` as PNG at ``path`` (parents created), close it and return the path."""
+    """Save ``fig`` as PNG at ``path`` (parents created, written atomically), close it and return the path."""
+    from koopmpc.files import save_figure_atomic
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    pyplot().close(fig)
+    try:
+        save_figure_atomic(fig, path, dpi=dpi, bbox_inches="tight")
+    finally:
+        pyplot().close(fig)
     return path
