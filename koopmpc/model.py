@@ -9,9 +9,12 @@ from typing import Any
 
 import numpy as np
 
+from koopmpc._json import loads_bounded
+from koopmpc._loaders import field_array, field_float, field_int, field_str, read_npz, where
 from koopmpc._validation import as_array, check_shape, positive_float
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, ModelFileError
+from koopmpc.files import savez_atomic
 from koopmpc.metrics import OneStepError, one_step_error
 from koopmpc.observables import Observable, observable_from_config
 
@@ -198,7 +201,9 @@ class KoopmanModel:
     def save(self, path: str | Path) -> Path:
         """Write the model (matrices, dt, observables, fit info) to NPZ, without pickle.
 
-        A SHA-256 checksum of the content is stored and verified by :meth:`load`.
+        A SHA-256 checksum of the content is stored and verified by :meth:`load`; it catches
+        accidental damage, not deliberate edits (it is unkeyed). The file is written atomically:
+        a failed save leaves a previous file at ``path`` intact.
         """
         path = Path(path)
         arrays: dict[str, np.ndarray] = {}
@@ -215,9 +220,7 @@ class KoopmanModel:
         content["checksum"] = np.array(_checksum(content))
         content["format"] = np.array("koopmpc.KoopmanModel")
         content["format_version"] = np.array(MODEL_FORMAT_VERSION)
-        with open(path, "wb") as fh:
-            np.savez_compressed(fh, **content)
-        return path
+        return savez_atomic(path, **content)
 
     @classmethod
     def load(cls, path: str | Path) -> KoopmanModel:
@@ -230,30 +233,34 @@ class KoopmanModel:
             (the file was altered).
         """
         path = Path(path)
-        if not path.is_file():
-            raise ModelFileError(f"path {str(path)!r} is not a file")
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                files = dict(npz.items())
-        except Exception as exc:
-            raise ModelFileError(f"path {str(path)!r} is not a readable NPZ file: {exc}") from exc
-        if str(files.pop("format", "")) != "koopmpc.KoopmanModel":
-            raise ModelFileError(f"path {str(path)!r} is not a koopmpc model file")
-        version = int(files.pop("format_version", -1))
+        files = read_npz(path, "koopmpc model")
+        if field_str(files, "format", path, default="") != "koopmpc.KoopmanModel":
+            raise ModelFileError(f"{where(path)} is not a koopmpc model file (no format 'koopmpc.KoopmanModel')")
+        version = field_int(files, "format_version", path)
         if version != MODEL_FORMAT_VERSION:
             raise ModelFileError(
-                f"path {str(path)!r} has model format version {version}; this koopmpc reads {MODEL_FORMAT_VERSION}"
+                f"{where(path)} has model format version {version}; this koopmpc reads {MODEL_FORMAT_VERSION}"
             )
-        stored = str(files.pop("checksum", ""))
+        files.pop("format"), files.pop("format_version")
+        stored = field_str(files, "checksum", path)
+        files.pop("checksum")
         if stored != _checksum(files):
-            raise ModelFileError(f"path {str(path)!r} failed its checksum: the file was altered or is corrupt")
+            raise ModelFileError(f"{where(path)} failed its checksum: the file was altered or is corrupt")
+        # the checksum is unkeyed: a rewritten file passes it, so every field is checked as untrusted
         try:
-            config = json.loads(str(files["observables"]))
+            matrices = [field_array(files, key, path, ndim=2) for key in ("A", "B", "C")]
+            dt = field_float(files, "dt", path, positive=True)
+            config = loads_bounded(field_str(files, "observables", path))
             obs = observable_from_config(_decode(config, files)) if config is not None else None
-            model = cls(files["A"], files["B"], files["C"], float(files["dt"]), observables=obs)
-            model.fit_info = json.loads(str(files["fit_info"]))
-        except (KeyError, json.JSONDecodeError, KoopmpcError) as exc:
-            raise ModelFileError(f"path {str(path)!r} holds an invalid model: {exc}") from exc
+            model = cls(*matrices, dt, observables=obs)
+            fit_info = loads_bounded(field_str(files, "fit_info", path))
+            if not isinstance(fit_info, dict):
+                raise ModelFileError(f"{where(path, 'fit_info')} must be a JSON object, got {type(fit_info).__name__}")
+            model.fit_info = fit_info
+        except ModelFileError:
+            raise
+        except (KeyError, ValueError, TypeError, AttributeError, IndexError, ArithmeticError, RecursionError) as exc:
+            raise ModelFileError(f"{where(path)} holds an invalid model: {type(exc).__name__}: {exc}") from exc
         return model
 
 

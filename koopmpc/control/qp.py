@@ -187,8 +187,12 @@ class DAQPSolver:
     name = "daqp"
 
     def __init__(self, primal_tol: float = 1e-9, shift_after: int | None = None, **settings: Any) -> None:
-        import daqp  # noqa: F401  (fail early when missing; instances hold no module, so they deep-copy)
+        import daqp  # (fail early when missing; instances hold no module, so they deep-copy)
 
+        known = set(daqp.Model().settings)
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise KoopmpcError(f"unknown DAQP settings {unknown}; DAQP knows {sorted(known)}")
         self._settings = {"primal_tol": float(primal_tol), **settings}
         self.shift_after = None if shift_after is None else int(shift_after)
         self._model: Any = None
