@@ -1,0 +1,222 @@
+"""Generate the C99 library of one fitted controller: data file, header and build files.
+
+The library (``templates/kmpc.c``, ``templates/kqp.c``) is generic; everything that belongs to
+one controller is precomputed here and written to ``kmpc_data.h`` (sizes) and ``kmpc_data.c``
+(``static const`` arrays):
+
+* the lift: the delay window (``Delays`` / ``Identity``), then the reduced model's projection;
+  the rest output and the model's steady-state output map for channels never seen;
+* the filter: ``x+ = F x + G u`` split into exact copies (the delay shift and the constant
+  disturbance, no arithmetic) and dense rows (the ``p`` identified rows of a delay model), the
+  measurement map ``H = [C, I]`` in compressed rows, the full gain ``K``, and ``P H'`` and
+  ``H P H' + R`` for the gain of a pattern of lost markers;
+* the MPC: the unconstrained minimiser of the condensed QP, ``-H^-1 q``, as one matrix
+  ``W = -H^-1 [q_z q_y q_u]`` and vector ``w0 = -H^-1 q_0`` (so the linear term and the first
+  solve of the QP are one matrix-vector product), the solver's factor ``L^-T`` of ``H = L L'``,
+  the rate rows, the bounds, and the steady-state input map ``u_ref = u_ref0 + K_u y_t`` of the
+  reference-input fallback;
+* the input maps (commands to model inputs and to plant signals).
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.linalg as sla
+
+from koopmpc.errors import KoopmpcError
+from koopmpc.export._build import TEMPLATES
+from koopmpc.export.qp_backend import csr_rows, inverse_cholesky
+
+__all__ = ["controller_data", "write_library"]
+
+_BIG = 1e30
+SOURCES = ("kqp.h", "kqp.c", "kmpc.h", "kmpc.c", "Makefile", "CMakeLists.txt", "example_loop.c", "kmpc_bench.c")
+
+
+def _lift_structure(model: Any) -> dict[str, Any]:
+    from koopmpc.observables import Delays, Identity, Projected
+
+    obs = model.observables
+    projection = None
+    if isinstance(obs, Projected):
+        projection = np.asarray(obs.projection, dtype=float)
+        obs = obs.base
+    if isinstance(obs, Identity):
+        d, du = 0, 0
+    elif isinstance(obs, Delays):
+        d, du = obs.n_delays, obs.input_delays
+    else:
+        raise KoopmpcError(
+            f"export_c supports models lifted by Delays or Identity (or their projection, a reduced model), "
+            f"got observables {model.observables!r}"
+        )
+    return {"n_delays": d, "input_delays": du, "projection": projection}
+
+
+def controller_data(controller: Any) -> dict[str, Any]:
+    """Everything the C library needs from ``controller`` (sizes and arrays), checked.
+
+    Parameters
+    ----------
+    controller : KoopmanController
+        Or any object with ``model``, ``estimator`` (a steady-state :class:`LiftedKalmanFilter`),
+        ``mpc`` (a condensed :class:`MPC` without soft output bounds) and ``input_map``.
+
+    Returns
+    -------
+    dict
+        ``"sizes"`` (name -> int) and ``"arrays"`` (name -> (C type, numpy array)).
+
+    Raises
+    ------
+    KoopmpcError
+        For a configuration the C library does not implement.
+    """
+    for attr in ("model", "estimator", "mpc", "input_map"):
+        if not hasattr(controller, attr):
+            raise KoopmpcError(f"controller must have a {attr!r} attribute (a KoopmanController), "
+                               f"got {type(controller).__name__}")
+    model, est, mpc, im = controller.model, controller.estimator, controller.mpc, controller.input_map
+    if getattr(est, "mode", None) != "steady_state":
+        raise KoopmpcError(f"export_c needs the steady-state filter (mode='steady_state'), got mode {est.mode!r}")
+    kind = est.disturbance_model
+    if kind not in (None, "output"):
+        raise KoopmpcError(f"export_c supports disturbance None or 'output', got {kind!r}")
+    qp = mpc.qp
+    if qp.formulation != "condensed":
+        raise KoopmpcError(f"export_c needs the condensed MPC, got formulation {qp.formulation!r}")
+    N, m = mpc.horizon, mpc.n_inputs
+    nv = N * m
+    if qp.n_variables != nv or qp.z_matrix is not None or qp.d_rows.size:
+        raise KoopmpcError("export_c does not implement soft output bounds (output_bounds=); export without them")
+    if getattr(mpc, "_fixed_u_ref", None) is not None and mpc._K_u.any():  # pragma: no cover - defensive
+        raise KoopmpcError("inconsistent fixed u_ref")
+
+    lift = _lift_structure(model)
+    A, B, C = (np.asarray(model.A, float), np.asarray(model.B, float), np.asarray(model.C, float))
+    n, mb, p = A.shape[0], B.shape[1], C.shape[0]
+    F, G, H = np.asarray(est._F), np.asarray(est._G), np.asarray(est._H)
+    est._steady_state_prior()
+    K, PHt, S = np.asarray(est._gain_full), np.asarray(est._PHt), np.asarray(est._S)
+    na = F.shape[0]
+
+    # prediction: rows that copy one entry (delay shift, constant disturbance), the rest dense
+    nnz = (F != 0).sum(axis=1)
+    copy = (nnz == 1) & (F.max(axis=1) == 1.0) & (F.min(axis=1) >= 0.0) & ~G.any(axis=1)
+    copy_dst = np.flatnonzero(copy)
+    copy_src = F[copy_dst].argmax(axis=1)
+    dense = np.flatnonzero(~copy)
+    h_ptr, h_idx, h_val = csr_rows(H, na)
+
+    # the model's steady-state output for a held input (channels never seen at reset)
+    Xss, *_ = np.linalg.lstsq(np.eye(n) - A, B, rcond=None)
+    steady = C @ Xss
+    rest = getattr(est, "rest_output", None)
+    rest = np.full(p, np.nan) if rest is None else np.asarray(rest, float)
+
+    # MPC: W = -H^-1 [q_z q_y q_u], w0 = -H^-1 q_0
+    Hq = np.asarray(qp.H, float)
+    J0 = inverse_cholesky(Hq)
+    q_u = np.zeros((nv, m)) if qp.q_u is None else np.asarray(qp.q_u, float)
+    stacked = np.hstack([np.asarray(qp.q_z, float), np.asarray(qp.q_y, float), q_u])
+    cho = sla.cho_factor(Hq, lower=True)
+    W = -sla.cho_solve(cho, stacked)
+    w0 = -sla.cho_solve(cho, np.asarray(qp.q_0, float))
+    r_ptr, r_idx, r_val = csr_rows(qp.A_ineq, nv)
+    rl = np.clip(qp.l_0[nv:], -_BIG, _BIG)
+    ru = np.clip(qp.u_0[nv:], -_BIG, _BIG)
+    du = np.full(m, _BIG) if mpc.du_max is None else np.minimum(np.asarray(mpc.du_max, float), _BIG)
+    Mu, cu = im.model_input_map(mb)
+
+    sizes = {
+        "N": n, "ND": na - n, "NA": na, "P": p, "M": m, "MB": mb, "NPLANT": im.n_plant_inputs, "HOR": N,
+        "NV": nv, "NR": int(r_ptr.size - 1), "NQP": 1, "HISTORY": int(model.observables.history_length),
+        "NDELAYS": lift["n_delays"], "INPUT_DELAYS": lift["input_delays"],
+        "NBASE": (lift["n_delays"] + 1) * p + lift["input_delays"] * mb,
+        "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size), "NCOPY": int(copy_dst.size),
+        "DIST": 1 if kind == "output" else 0,
+    }  # fmt: skip
+    real, integer = "kqp_real", "int"
+    arrays: dict[str, tuple[str, np.ndarray]] = {
+        "copy_dst": (integer, copy_dst), "copy_src": (integer, copy_src), "F_rows": (integer, dense),
+        "F_dense": (real, F[dense]), "G_dense": (real, G[dense]),
+        "H_ptr": (integer, h_ptr), "H_idx": (integer, h_idx), "H_val": (real, h_val),
+        "K": (real, K), "PHt": (real, PHt.T), "S": (real, S),
+        "steady_gain": (real, steady), "rest_output": (real, np.nan_to_num(rest, nan=0.0)),
+        "rest_known": (integer, np.isfinite(rest).astype(int)),
+        "projection": (real, lift["projection"] if lift["projection"] is not None else np.zeros(1)),
+        "qp0_J0": (real, np.asfortranarray(J0).ravel(order="F")), "qp0_W": (real, W), "qp0_w0": (real, w0),
+        "rate_ptr": (integer, r_ptr), "rate_idx": (integer, r_idx if r_idx.size else np.zeros(1, int)),
+        "rate_val": (real, r_val if r_val.size else np.zeros(1)),
+        "rate_lo": (real, rl if rl.size else np.zeros(1)), "rate_hi": (real, ru if ru.size else np.zeros(1)),
+        "lower": (real, np.asarray(im.lower, float)), "upper": (real, np.asarray(im.upper, float)),
+        "du_max": (real, du), "u_ref0": (real, np.asarray(mpc._u_ref0, float)),
+        "K_u": (real, np.asarray(mpc._K_u, float)),
+        "model_matrix": (real, Mu), "model_offset": (real, cu),
+        "plant_matrix": (real, im.plant_matrix), "plant_offset": (real, im.plant_offset),
+    }  # fmt: skip
+    for name, (_, arr) in arrays.items():
+        if not np.all(np.isfinite(arr)):
+            raise KoopmpcError(f"the controller's {name} holds non-finite values; it cannot be exported")
+    return {"sizes": sizes, "arrays": arrays}
+
+
+def _c_array(ctype: str, name: str, arr: np.ndarray) -> str:
+    flat = np.asarray(arr).ravel()
+    if flat.size == 0:
+        flat = np.zeros(1, dtype=flat.dtype)
+    items = [str(int(v)) for v in flat] if ctype == "int" else [repr(float(v)) for v in flat]
+    lines = [", ".join(items[i : i + 6]) for i in range(0, len(items), 6)]
+    return f"const {ctype} kmpc_{name}[{flat.size}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
+
+
+def write_library(controller: Any, out_dir: str | Path, *, description: str = "") -> Path:
+    """Write the C library of ``controller`` to ``out_dir`` (created); returns the folder.
+
+    See :func:`koopmpc.export.export_c`.
+    """
+    data = controller_data(controller)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    sizes, arrays = data["sizes"], data["arrays"]
+    header = [
+        "/* Generated by koopmpc.export.export_c: sizes of one exported controller. */",
+        f"/* {description} */" if description else "",
+        "#ifndef KMPC_DATA_H", "#define KMPC_DATA_H", "", '#include <stddef.h>', '#include "kqp.h"', "",
+    ]  # fmt: skip
+    header += [f"#define KMPC_{k} {v}" for k, v in sizes.items()]
+    header.append("")
+    for name, (ctype, arr) in arrays.items():
+        header.append(f"extern const {ctype} kmpc_{name}[{max(1, np.asarray(arr).size)}];")
+    header += [
+        "extern const kqp_real *const kmpc_qp_J0[KMPC_NQP];",
+        "extern const kqp_real *const kmpc_qp_W[KMPC_NQP];",
+        "extern const kqp_real *const kmpc_qp_w0[KMPC_NQP];",
+        "", "#endif", "",
+    ]  # fmt: skip
+    (out / "kmpc_data.h").write_text("\n".join(header))
+    body = ["/* Generated by koopmpc.export.export_c: the matrices of one exported controller. */",
+            '#include "kmpc_data.h"', ""]
+    total = []
+    for name, (ctype, arr) in arrays.items():
+        body.append(_c_array(ctype, name, arr))
+        total.append(f"sizeof(kmpc_{name})")
+    body += [
+        "const kqp_real *const kmpc_qp_J0[KMPC_NQP] = {kmpc_qp0_J0};",
+        "const kqp_real *const kmpc_qp_W[KMPC_NQP] = {kmpc_qp0_W};",
+        "const kqp_real *const kmpc_qp_w0[KMPC_NQP] = {kmpc_qp0_w0};",
+        "",
+        "size_t kmpc_data_bytes(void)",
+        "{",
+        "    return " + "\n        + ".join(total) + ";",
+        "}",
+        "",
+    ]
+    (out / "kmpc_data.c").write_text("\n".join(body))
+    for name in SOURCES:
+        shutil.copyfile(TEMPLATES / name, out / name)
+    return out

@@ -1,0 +1,22 @@
+# The exported koopmpc controller as a static library (kmpc) and an example loop.
+#   cmake -S . -B build && cmake --build build          double precision
+#   cmake -S . -B build -DKMPC_FLOAT=ON                  single precision
+cmake_minimum_required(VERSION 3.10)
+project(kmpc C)
+set(CMAKE_C_STANDARD 99)
+set(CMAKE_C_STANDARD_REQUIRED ON)
+option(KMPC_FLOAT "single precision (kmpc_real = float)" OFF)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+add_library(kmpc STATIC kmpc.c kqp.c kmpc_data.c)
+target_include_directories(kmpc PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
+if(KMPC_FLOAT)
+  target_compile_definitions(kmpc PUBLIC KOOPMPC_FLOAT)
+endif()
+find_library(MATH_LIBRARY m)
+if(MATH_LIBRARY)
+  target_link_libraries(kmpc PUBLIC ${MATH_LIBRARY})
+endif()
+add_executable(example_loop example_loop.c)
+target_link_libraries(example_loop kmpc)

@@ -1,0 +1,26 @@
+# Build the exported koopmpc controller: a static library libkmpc.a and the example loop.
+#   make                  double precision
+#   make FLOAT=1          single precision (kmpc_real = float)
+#   make CFLAGS="-O3 -mcpu=cortex-a72"   e.g. for a Raspberry Pi 4
+CC ?= cc
+CFLAGS ?= -std=c99 -O3 -Wall -Wextra
+ifeq ($(FLOAT),1)
+CPPFLAGS += -DKOOPMPC_FLOAT
+endif
+OBJ = kmpc.o kqp.o kmpc_data.o
+
+all: libkmpc.a example_loop
+
+libkmpc.a: $(OBJ)
+	$(AR) rcs $@ $(OBJ)
+
+%.o: %.c kmpc.h kqp.h kmpc_data.h
+	$(CC) $(CPPFLAGS) $(CFLAGS) -c $< -o $@
+
+example_loop: example_loop.c libkmpc.a
+	$(CC) $(CPPFLAGS) $(CFLAGS) example_loop.c libkmpc.a -lm -o $@
+
+clean:
+	rm -f $(OBJ) libkmpc.a example_loop
+
+.PHONY: all clean

@@ -1,0 +1,310 @@
+/* kmpc: the exported controller's step (see kmpc.h); the matrices are in kmpc_data.c. */
+#include "kmpc.h"
+
+#include <math.h>
+#include <string.h>
+
+#ifdef KOOPMPC_FLOAT
+#define KMPC_SQRT sqrtf
+#else
+#define KMPC_SQRT sqrt
+#endif
+#define KMPC_BIG ((kmpc_real)1e30)
+
+static int finite(kmpc_real v) { return v == v && v < KMPC_BIG && v > -KMPC_BIG; }
+
+size_t kmpc_workspace_bytes(void) { return sizeof(kmpc_t); }
+
+int kmpc_init(kmpc_t *c)
+{
+    int q;
+    memset(c, 0, sizeof(*c));
+    for (q = 0; q < KMPC_NQP; ++q)
+        kqp_setup(&c->qp[q], KMPC_NV, KMPC_NR, kmpc_qp_J0[q], kmpc_rate_ptr, kmpc_rate_idx, kmpc_rate_val,
+                  c->qp_mem[q], c->qp_imem[q]);
+    return KMPC_OK;
+}
+
+void kmpc_set_max_iter(kmpc_t *c, int max_iter)
+{
+    int q;
+    for (q = 0; q < KMPC_NQP; ++q) c->qp[q].max_iter = max_iter;
+}
+
+const kmpc_real *kmpc_state(const kmpc_t *c) { return c->x; }
+
+void kmpc_plant_inputs(const kmpc_real *u, kmpc_real *plant)
+{
+    int i, j;
+    for (i = 0; i < KMPC_NPLANT; ++i) {
+        kmpc_real t = kmpc_plant_offset[i];
+        for (j = 0; j < KMPC_M; ++j) t += kmpc_plant_matrix[i * KMPC_M + j] * u[j];
+        plant[i] = t;
+    }
+}
+
+/* model input of the command u */
+static void model_input(const kmpc_real *u, kmpc_real *um)
+{
+    int i, j;
+    for (i = 0; i < KMPC_MB; ++i) {
+        kmpc_real t = kmpc_model_offset[i];
+        for (j = 0; j < KMPC_M; ++j) t += kmpc_model_matrix[i * KMPC_M + j] * u[j];
+        um[i] = t;
+    }
+}
+
+/* ------------------------------------------------------------------ filter */
+static void filter_predict(kmpc_t *c, const kmpc_real *um)
+{
+    int i, j;
+    const kmpc_real *x = c->x;
+    for (i = 0; i < KMPC_NCOPY; ++i) c->xn[kmpc_copy_dst[i]] = x[kmpc_copy_src[i]];
+    for (i = 0; i < KMPC_NDENSE; ++i) {
+        const kmpc_real *row = kmpc_F_dense + (size_t)i * KMPC_NA;
+        const kmpc_real *g = kmpc_G_dense + (size_t)i * KMPC_MB;
+        kmpc_real t = 0;
+        for (j = 0; j < KMPC_NA; ++j) t += row[j] * x[j];
+        for (j = 0; j < KMPC_MB; ++j) t += g[j] * um[j];
+        c->xn[kmpc_F_rows[i]] = t;
+    }
+    memcpy(c->x, c->xn, sizeof(c->x));
+}
+
+/* correct with the finite entries of y; returns 0, or -1 if C P C' + R of the pattern is not definite */
+static int filter_correct(kmpc_t *c, const kmpc_real *y)
+{
+    int i, j, k, ns = 0;
+    for (i = 0; i < KMPC_P; ++i) {
+        kmpc_real t;
+        if (!finite(y[i])) continue;
+        t = y[i];
+        for (k = kmpc_H_ptr[i]; k < kmpc_H_ptr[i + 1]; ++k) t -= kmpc_H_val[k] * c->x[kmpc_H_idx[k]];
+        c->seen[ns] = i;
+        c->e[ns++] = t;
+    }
+    c->status.n_seen = ns;
+    if (ns == 0) return 0;
+    if (ns == KMPC_P) { /* x += K e */
+        for (i = 0; i < KMPC_NA; ++i) {
+            const kmpc_real *row = kmpc_K + (size_t)i * KMPC_P;
+            kmpc_real t = 0;
+            for (j = 0; j < KMPC_P; ++j) t += row[j] * c->e[j];
+            c->x[i] += t;
+        }
+        return 0;
+    }
+    /* lost markers: w = S_ss^-1 e_s by Cholesky of S_ss = (C P C' + R)[s, s]; x += (P C')[:, s] w */
+    for (i = 0; i < ns; ++i)
+        for (j = 0; j <= i; ++j) {
+            kmpc_real t = kmpc_S[c->seen[i] * KMPC_P + c->seen[j]];
+            for (k = 0; k < j; ++k) t -= c->Ls[i * KMPC_P + k] * c->Ls[j * KMPC_P + k];
+            if (i == j) {
+                if (!(t > 0)) return -1;
+                c->Ls[i * KMPC_P + i] = KMPC_SQRT(t);
+            } else {
+                c->Ls[i * KMPC_P + j] = t / c->Ls[j * KMPC_P + j];
+            }
+        }
+    for (i = 0; i < ns; ++i) {
+        kmpc_real t = c->e[i];
+        for (k = 0; k < i; ++k) t -= c->Ls[i * KMPC_P + k] * c->w[k];
+        c->w[i] = t / c->Ls[i * KMPC_P + i];
+    }
+    for (i = ns - 1; i >= 0; --i) {
+        kmpc_real t = c->w[i];
+        for (k = i + 1; k < ns; ++k) t -= c->Ls[k * KMPC_P + i] * c->w[k];
+        c->w[i] = t / c->Ls[i * KMPC_P + i];
+    }
+    for (j = 0; j < ns; ++j) {
+        const kmpc_real *col = kmpc_PHt + (size_t)c->seen[j] * KMPC_NA;
+        kmpc_real wj = c->w[j];
+        for (i = 0; i < KMPC_NA; ++i) c->x[i] += wj * col[i];
+    }
+    return 0;
+}
+
+/* ------------------------------------------------------------------ reset */
+/* value of channel j at row t of the history with lost readings filled (kmpc.h) */
+static kmpc_real filled(const kmpc_real *yh, int rows, int t, int j, const kmpc_real *fallback)
+{
+    int r;
+    for (r = t; r >= 0; --r)
+        if (finite(yh[(size_t)r * KMPC_P + j])) return yh[(size_t)r * KMPC_P + j];
+    for (r = t + 1; r < rows; ++r)
+        if (finite(yh[(size_t)r * KMPC_P + j])) return yh[(size_t)r * KMPC_P + j];
+    return fallback[j];
+}
+
+static void held_lower(kmpc_real *u)
+{
+    int j;
+    for (j = 0; j < KMPC_M; ++j) u[j] = kmpc_lower[j];
+}
+
+int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_real *u_history, int n_u_rows,
+               const kmpc_real *u_held)
+{
+    int i, j, k;
+    kmpc_real um[KMPC_MB], fallback[KMPC_P], lower[KMPC_M];
+    const kmpc_real *u_last;
+    if (n_rows < 1 || !y_history || n_u_rows < 0 || (n_u_rows > 0 && !u_history)) return KMPC_ERR_ARGUMENT;
+    for (i = 0; i < n_u_rows * KMPC_M; ++i)
+        if (!finite(u_history[i])) return KMPC_ERR_ARGUMENT;
+    held_lower(lower);
+    if (n_u_rows == 0) { /* a start from rest: the lower bound held throughout */
+        u_history = lower;
+        n_u_rows = 1;
+    }
+    u_last = u_history + (size_t)(n_u_rows - 1) * KMPC_M;
+    if (!u_held) u_held = u_last;
+    for (j = 0; j < KMPC_M; ++j)
+        if (!finite(u_held[j]) || u_held[j] < kmpc_lower[j] || u_held[j] > kmpc_upper[j]) return KMPC_ERR_ARGUMENT;
+    /* channels never seen: the rest output where known, else the model's steady state for the last input */
+    model_input(u_last, um);
+    for (j = 0; j < KMPC_P; ++j) {
+        kmpc_real t = 0;
+        for (k = 0; k < KMPC_MB; ++k) t += kmpc_steady_gain[j * KMPC_MB + k] * um[k];
+        fallback[j] = kmpc_rest_known[j] ? kmpc_rest_output[j] : t;
+    }
+    /* the lift [y_t; y_t-1; ...; y_t-d; u_t-1; ...; u_t-du] of the history with lost readings filled
+     * (rows before the history: copies of its first row), then the projection of a reduced model */
+    for (k = 0; k <= KMPC_NDELAYS; ++k) {
+        int t = n_rows - 1 - k;
+        for (j = 0; j < KMPC_P; ++j) c->base[k * KMPC_P + j] = filled(y_history, n_rows, t < 0 ? 0 : t, j, fallback);
+    }
+    for (k = 1; k <= KMPC_INPUT_DELAYS; ++k) {
+        int t = n_u_rows - k;
+        model_input(u_history + (size_t)(t < 0 ? 0 : t) * KMPC_M, um);
+        for (j = 0; j < KMPC_MB; ++j) c->base[(KMPC_NDELAYS + 1) * KMPC_P + (k - 1) * KMPC_MB + j] = um[j];
+    }
+#if KMPC_PROJECTED
+    for (i = 0; i < KMPC_N; ++i) {
+        kmpc_real t = 0;
+        for (j = 0; j < KMPC_NBASE; ++j) t += kmpc_projection[(size_t)i * KMPC_NBASE + j] * c->base[j];
+        c->x[i] = t;
+    }
+#else
+    for (i = 0; i < KMPC_N; ++i) c->x[i] = c->base[i];
+#endif
+    for (i = KMPC_N; i < KMPC_NA; ++i) c->x[i] = 0;
+#if KMPC_DIST == 1
+    /* the output disturbance starts at the reconstruction error y_t - C z0 of the current sample */
+    for (j = 0; j < KMPC_P; ++j) {
+        kmpc_real t = c->base[j];
+        for (k = kmpc_H_ptr[j]; k < kmpc_H_ptr[j + 1]; ++k)
+            if (kmpc_H_idx[k] < KMPC_N) t -= kmpc_H_val[k] * c->x[kmpc_H_idx[k]];
+        c->x[KMPC_N + j] = t;
+    }
+#endif
+    memcpy(c->u_prev, u_held, sizeof(c->u_prev));
+    c->has_u_prev = 1;
+    c->has_x_prev = 0;
+    c->has_plan = 0;
+    c->plan_age = 0;
+    c->started = 1;
+    c->status.code = KMPC_OK;
+    c->status.n_fallbacks = 0;
+    return KMPC_OK;
+}
+
+/* ------------------------------------------------------------------ MPC */
+static int mpc_solve(kmpc_t *c, const kmpc_real *z, const kmpc_real *y_t, kmpc_real *u_out)
+{
+    int q = c->has_u_prev ? 0 : KMPC_NQP - 1, i, j, st, fallback = KMPC_OK;
+    const kmpc_real *W = kmpc_qp_W[q];
+    kmpc_real *U = c->plan;
+    kqp_t *s = &c->qp[q];
+    int nth = KMPC_N + KMPC_P + KMPC_M;
+    /* unconstrained minimiser -H^-1 q = W [z; y_t; u_prev] + w0 */
+    memcpy(c->theta, z, sizeof(kmpc_real) * KMPC_N);
+    memcpy(c->theta + KMPC_N, y_t, sizeof(kmpc_real) * KMPC_P);
+    for (j = 0; j < KMPC_M; ++j) c->theta[KMPC_N + KMPC_P + j] = c->has_u_prev ? c->u_prev[j] : 0;
+    for (i = 0; i < KMPC_NV; ++i) {
+        const kmpc_real *row = W + (size_t)i * nth;
+        kmpc_real t = kmpc_qp_w0[q][i];
+        for (j = 0; j < nth; ++j) t += row[j] * c->theta[j];
+        c->xunc[i] = t;
+    }
+    for (i = 0; i < KMPC_HOR; ++i)
+        for (j = 0; j < KMPC_M; ++j) {
+            c->lb[i * KMPC_M + j] = kmpc_lower[j];
+            c->ub[i * KMPC_M + j] = kmpc_upper[j];
+        }
+    if (c->has_u_prev)
+        for (j = 0; j < KMPC_M; ++j)
+            if (kmpc_du_max[j] < KMPC_BIG) {
+                if (c->u_prev[j] - kmpc_du_max[j] > c->lb[j]) c->lb[j] = c->u_prev[j] - kmpc_du_max[j];
+                if (c->u_prev[j] + kmpc_du_max[j] < c->ub[j]) c->ub[j] = c->u_prev[j] + kmpc_du_max[j];
+            }
+    if (!c->has_x_prev) kqp_cold(s);
+    st = kqp_solve_unc(s, c->xunc, c->lb, c->ub, kmpc_rate_lo, kmpc_rate_hi);
+    c->status.qp_status = st;
+    c->status.iterations = s->iterations;
+    if (st == KQP_SOLVED) {
+        memcpy(U, s->x, sizeof(kmpc_real) * KMPC_NV);
+        c->has_x_prev = 1;
+    } else {
+        c->has_x_prev = 0;
+        if (c->has_plan && c->plan_age < KMPC_HOR - 1) {
+            memmove(U, U + KMPC_M, sizeof(kmpc_real) * (KMPC_NV - KMPC_M));
+            fallback = KMPC_FALLBACK_SHIFTED;
+        } else {
+            for (j = 0; j < KMPC_M; ++j) {
+                kmpc_real t = kmpc_u_ref0[j];
+                for (i = 0; i < KMPC_P; ++i) t += kmpc_K_u[j * KMPC_P + i] * y_t[i];
+                for (i = 0; i < KMPC_HOR; ++i) U[i * KMPC_M + j] = t;
+            }
+            fallback = KMPC_FALLBACK_REFERENCE;
+        }
+        c->status.n_fallbacks++;
+    }
+    /* the first move within its bounds and rate limits exactly */
+    for (j = 0; j < KMPC_M; ++j) {
+        kmpc_real lo = kmpc_lower[j], hi = kmpc_upper[j];
+        if (c->has_u_prev && kmpc_du_max[j] < KMPC_BIG) {
+            if (c->u_prev[j] - kmpc_du_max[j] > lo) lo = c->u_prev[j] - kmpc_du_max[j];
+            if (c->u_prev[j] + kmpc_du_max[j] < hi) hi = c->u_prev[j] + kmpc_du_max[j];
+        }
+        if (U[j] > hi) U[j] = hi;
+        if (U[j] < lo) U[j] = lo;
+        if (U[j] > kmpc_upper[j]) U[j] = kmpc_upper[j];
+        if (U[j] < kmpc_lower[j]) U[j] = kmpc_lower[j];
+    }
+    c->has_plan = fallback != KMPC_FALLBACK_REFERENCE;
+    c->plan_age = fallback == KMPC_FALLBACK_SHIFTED ? c->plan_age + 1 : 0;
+    memcpy(c->u_prev, U, sizeof(c->u_prev));
+    c->has_u_prev = 1;
+    memcpy(u_out, U, sizeof(kmpc_real) * KMPC_M);
+    return fallback;
+}
+
+int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *u_out)
+{
+    int j, code;
+    kmpc_real um[KMPC_MB], yt[KMPC_P];
+    if (!c->started) return c->status.code = KMPC_ERR_NOT_RESET;
+    for (j = 0; j < KMPC_P; ++j)
+        if (!finite(y_ref[j])) {
+            if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
+            return c->status.code = KMPC_ERR_ARGUMENT;
+        }
+    /* 1. filter: predict with the command held since the last sample, correct with y */
+    {
+        model_input(c->u_prev, um);
+        filter_predict(c, um);
+    }
+    if (filter_correct(c, y) < 0) return c->status.code = KMPC_ERR_NUMERICAL;
+    for (j = 0; j < KMPC_NA; ++j)
+        if (!finite(c->x[j])) {
+            if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
+            return c->status.code = KMPC_ERR_NUMERICAL;
+        }
+    /* 2.-3. MPC on the tracked output y_ref - d */
+    for (j = 0; j < KMPC_P; ++j) yt[j] = y_ref[j];
+#if KMPC_DIST == 1
+    for (j = 0; j < KMPC_P; ++j) yt[j] -= c->x[KMPC_N + j];
+#endif
+    code = mpc_solve(c, c->x, yt, u_out);
+    return c->status.code = code;
+}

@@ -1,0 +1,76 @@
+/*
+ * kqp: a dense dual active-set QP solver (Goldfarb and Idnani's method) for
+ *
+ *     minimise    0.5 x' H x + q' x
+ *     subject to  lb <= x <= ub              (one simple bound pair per variable)
+ *                 rl <= a_r' x <= ru          (sparse rows a_r, compressed-row storage)
+ *
+ * with a fixed positive definite H, given once as the upper-triangular factor
+ * J0 = L^-T of H = L L' (column-major). The method starts from the unconstrained
+ * minimiser -H^-1 q and adds violated constraints one at a time, keeping the
+ * multipliers of the active set non-negative; every iterate solves the KKT
+ * system of its active set exactly, so the result is the QP's exact solution
+ * (to rounding). Between solves the active set and its factorisation are kept
+ * (only q and the bounds change in MPC): the next solve starts from that set.
+ *
+ * No allocation: the caller gives one block of KQP_MEM_REALS(nv, nr) reals and
+ * KQP_MEM_INTS(nv, nr) ints.
+ */
+#ifndef KQP_H
+#define KQP_H
+
+#include <stddef.h>
+
+#ifdef KOOPMPC_FLOAT
+typedef float kqp_real;
+#else
+typedef double kqp_real;
+#endif
+
+/* status codes */
+#define KQP_SOLVED 1
+#define KQP_INFEASIBLE (-1)
+#define KQP_ITER_LIMIT (-4)
+#define KQP_NOT_FINITE (-8)
+
+#define KQP_MEM_REALS(nv, nr) (2 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)))
+#define KQP_MEM_INTS(nv, nr) ((size_t)(nv) + ((size_t)(nv) + (nr)))
+
+typedef struct {
+    int nv, nr;
+    const kqp_real *J0;    /* (nv, nv) column-major, L^-T */
+    const int *row_ptr;    /* (nr + 1) */
+    const int *row_idx;    /* (row_ptr[nr]) */
+    const kqp_real *row_val;
+    int max_iter;          /* iterations (additions + removals) per solve; 0: no solve at all */
+    kqp_real tol;          /* violation tolerance (absolute, in the units of the rows) */
+    /* workspace */
+    kqp_real *J, *R;       /* (nv, nv) each: J = L^-T Q, R upper triangular (k, k) */
+    kqp_real *x, *d, *z, *r, *u, *tmp;
+    kqp_real *slack;       /* (nv + nr) scratch */
+    kqp_real *dummy;
+    int *act;              /* (nv) active constraints: 2 * index + side (side 1: upper) */
+    int *pos;              /* (nv + nr) position in act, or -1 */
+    int nact;
+    /* outcome of the last solve */
+    int status, iterations;
+} kqp_t;
+
+/* Set up the solver on the caller's memory (KQP_MEM_REALS / KQP_MEM_INTS entries). */
+void kqp_setup(kqp_t *s, int nv, int nr, const kqp_real *J0, const int *row_ptr, const int *row_idx,
+               const kqp_real *row_val, kqp_real *real_mem, int *int_mem);
+/* Forget the active set (the next solve starts cold). */
+void kqp_cold(kqp_t *s);
+/* Solve from the unconstrained minimiser x_unc = -H^-1 q; bounds lb, ub (nv), rl, ru (nr)
+ * (+-1e30 or beyond means unbounded). The solution is in s->x; returns s->status. */
+int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub,
+                  const kqp_real *rl, const kqp_real *ru);
+/* The same from q (computes x_unc = -J0 J0' q). */
+int kqp_solve(kqp_t *s, const kqp_real *q, const kqp_real *lb, const kqp_real *ub, const kqp_real *rl,
+              const kqp_real *ru);
+/* Multiplier of every constraint (nv + nr): positive at an upper bound, negative at a lower one. */
+void kqp_duals(const kqp_t *s, kqp_real *dual);
+size_t kqp_mem_reals(int nv, int nr);
+size_t kqp_mem_ints(int nv, int nr);
+
+#endif
