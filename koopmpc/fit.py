@@ -25,10 +25,11 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from koopmpc._memory import check_allocation
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.model import KoopmanModel
-from koopmpc.observables import DEFAULT_CHUNK_ROWS, Delays, Observable, SnapshotChunk
+from koopmpc.observables import DEFAULT_CHUNK_ROWS, Affine, Delays, Observable, SnapshotChunk
 
 
 @dataclass
@@ -66,6 +67,9 @@ class HDMDAccumulator:
     def __post_init__(self) -> None:
         p, m = self.n_outputs, self.n_inputs
         n = self.observables.n_features(p, m)
+        # Gram matrix and one working copy of it (scaling, factorisation), before allocating anything
+        check_allocation(16.0 * (n + m) ** 2, f"HDMD with {self.observables!r} on {p} outputs and {m} inputs "
+                         f"({n + m:,} regressors)", "use fewer observables (e.g. fewer delays)")
         self.n_lift = n
         shift = self.observables.shift_structure(p, m) if self.exploit_structure else None
         self.shift = np.full(n, -1, dtype=int) if shift is None else np.asarray(shift, dtype=int)
@@ -105,6 +109,7 @@ class HDMDAccumulator:
             )
         hankel = self.exploit_structure and type(self.observables) is Delays and not self.fit_output
         for y, u in data.iter_arrays():
+            _check_scale(y, u, data)
             if hankel:
                 self.add_delay_episode(y, u)
                 if progress is not None:
@@ -143,16 +148,7 @@ class HDMDAccumulator:
         else:
             ok = np.ones(t.size, dtype=bool)
         w = np.hstack([y, u])
-
-        def pos(lag: int, cols: np.ndarray) -> np.ndarray:
-            return (lag + 1) * q + cols  # lag -1 is the block of w_{t+1}
-
-        phi = np.concatenate(
-            [pos(k, np.arange(p)) for k in range(d + 1)]
-            + [pos(k, p + np.arange(m)) for k in range(1, du + 1)]
-            + [pos(0, p + np.arange(m))]
-        )
-        target = pos(-1, np.arange(p))
+        phi, target = delay_window_positions(d, du, p, m)
         edges = np.flatnonzero(np.diff(np.concatenate([[0], ok.astype(np.int8), [0]])))
         for start, stop in zip(edges[::2], edges[1::2]):
             M = _window_gram(w, int(t[start]), int(t[stop - 1]) + 1, L)
@@ -171,6 +167,25 @@ class HDMDAccumulator:
             self.cross_y += other.cross_y
         self.n_pairs += other.n_pairs
         self.n_dropped += other.n_dropped
+        return self
+
+    def subtract(self, other: HDMDAccumulator) -> HDMDAccumulator:
+        """Remove the sums of a subset of this accumulator's data (the inverse of :meth:`merge`).
+
+        Cross-validation fits each fold by subtracting the held-out part's sums from the total
+        instead of summing the rest again; the result equals an accumulator of the remaining
+        data up to floating-point rounding of the sums.
+        """
+        if other.gram.shape != self.gram.shape or other.cross.shape != self.cross.shape:
+            raise KoopmpcError("other accumulator was built for a different observable or data shape")
+        if other.n_pairs > self.n_pairs:
+            raise KoopmpcError(f"other holds {other.n_pairs} pairs, more than this accumulator's {self.n_pairs}")
+        self.gram -= other.gram
+        self.cross -= other.cross
+        if self.cross_y is not None and other.cross_y is not None:
+            self.cross_y -= other.cross_y
+        self.n_pairs -= other.n_pairs
+        self.n_dropped -= other.n_dropped
         return self
 
     def solve(self, dt: float, *, rcond: float | None = None, ridge: float = 0.0) -> KoopmanModel:
@@ -199,10 +214,13 @@ class HDMDAccumulator:
         if not np.isfinite(ridge) or ridge < 0:
             raise KoopmpcError(f"ridge must be a finite number >= 0, got {ridge}")
         if self.n_pairs == 0:
+            raise _no_pairs_error(self.observables, self.n_dropped)
+        bad = np.flatnonzero(~np.isfinite(np.diag(self.gram)))
+        if bad.size or not np.isfinite(self.cross).all():
+            which = f"regressor {int(bad[0])} of {q}" if bad.size else "a cross term"
             raise KoopmpcError(
-                f"no usable snapshot pairs: the data are shorter than the observable's window "
-                f"({self.observables.history_length} samples) or every pair touches a NaN "
-                f"({self.n_dropped} dropped)"
+                f"the HDMD sums overflowed ({which} is not finite): the lifted values are too large; "
+                f"rescale the data or use lower-order observables"
             )
         if self.n_pairs < q and ridge == 0.0:
             raise KoopmpcError(
@@ -253,6 +271,29 @@ class HDMDAccumulator:
 
 
 
+def _no_pairs_error(observables: Observable, n_dropped: int) -> KoopmpcError:
+    return KoopmpcError(
+        f"no usable snapshot pairs: the data are shorter than the observable's window "
+        f"({observables.history_length} samples) or every pair touches a NaN "
+        f"({n_dropped} dropped)"
+    )
+
+
+def _check_scale(y: np.ndarray, u: np.ndarray, data: Dataset) -> None:
+    """Refuse data so large that the sums of products of samples would overflow; names the column."""
+    limit = np.sqrt(np.finfo(float).max / (16.0 * max(y.shape[0], 1)))
+    for arr, kind, names in ((y, "output", data.output_names), (u, "input", data.input_names)):
+        peak = np.fmax.reduce(np.abs(arr), axis=0)  # NaN (lost readings) ignored
+        over = np.flatnonzero(peak > limit)
+        if over.size:
+            j = int(over[0])
+            label = f"{kind} column {j}" + (f" ({names[j]!r})" if names else "")
+            raise KoopmpcError(
+                f"{label} reaches {peak[j]:.3g}: HDMD sums products of samples, which overflow beyond "
+                f"about {limit:.3g} for {y.shape[0]} samples; rescale that column"
+            )
+
+
 def _solve_normal_equations(gs: np.ndarray, rhs: np.ndarray, rcond: float | None) -> tuple[np.ndarray, int, float]:
     """Minimum-norm solution of ``gs x = rhs`` for a scaled Gram matrix ``gs`` (unit diagonal).
 
@@ -288,6 +329,39 @@ def _solve_normal_equations(gs: np.ndarray, rhs: np.ndarray, rcond: float | None
     inv = (evecs[:, keep] / evals[keep]) @ evecs[:, keep].T
     rank = int(keep.sum())
     return inv @ rhs, rank, float(evals[-1] / evals[keep][0]) if rank else float("inf")
+
+
+def delay_window_positions(n_delays: int, input_delays: int, p: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where ``Delays(n_delays, input_delays)``'s regressors and target sit in a window Gram.
+
+    With ``q = p + m`` the window Gram of :func:`window_gram` holds lag ``k`` (``-1`` for
+    ``w_{t+1}``) of ``w_t = [y_t; u_t]`` at rows ``(k + 1) q ..``; its blocks for a smaller
+    delay count are a sub-block of a larger window's, so one window Gram serves every delay
+    count up to its own.
+
+    Returns
+    -------
+    phi : ndarray of int, shape (n + m,)
+        Rows of ``[z_t; u_t]``: ``y_t .. y_{t-d}``, ``u_{t-1} .. u_{t-d_u}``, then ``u_t``.
+    target : ndarray of int, shape (p,)
+        Rows of ``y_{t+1}``.
+    """
+    q = p + m
+
+    def pos(lag: int, cols: np.ndarray) -> np.ndarray:
+        return (lag + 1) * q + cols  # lag -1 is the block of w_{t+1}
+
+    phi = np.concatenate(
+        [pos(k, np.arange(p)) for k in range(n_delays + 1)]
+        + [pos(k, p + np.arange(m)) for k in range(1, input_delays + 1)]
+        + [pos(0, p + np.arange(m))]
+    )
+    return phi, pos(-1, np.arange(p))
+
+
+def window_gram(w: np.ndarray, a: int, b: int, L: int) -> np.ndarray:
+    """Public name of the window Gram ``M`` of the Hankel fast path (see :func:`_window_gram`)."""
+    return _window_gram(w, a, b, L)
 
 
 def _window_gram(w: np.ndarray, a: int, b: int, L: int) -> np.ndarray:
@@ -326,6 +400,7 @@ def fit_hdmd(
     chunk_rows: int = DEFAULT_CHUNK_ROWS,
     exploit_structure: bool = True,
     progress: bool = False,
+    affine: bool = False,
 ) -> KoopmanModel:
     """Identify a lifted linear model by Hankel DMD (paper, eq. ABdefinition).
 
@@ -349,6 +424,11 @@ def fit_hdmd(
         Fix the known shift rows of delay observables exactly (recommended).
     progress : bool
         Show a tqdm progress bar over samples.
+    affine : bool
+        Append a constant feature (:class:`~koopmpc.observables.Affine`): ``z = [f(y); 1]``, so
+        the model is ``z+ = A z + B u + c`` with the offset ``c`` in the last column of ``A`` and
+        the markers' offset from the origin one mode of eigenvalue exactly 1 (default False: the
+        paper's lifting). The model's observables are then ``Affine(observables)``.
 
     Returns
     -------
@@ -381,7 +461,11 @@ def fit_hdmd(
     """
     if not isinstance(observables, Observable):
         raise KoopmpcError(f"observables must be a koopmpc Observable, got {type(observables).__name__}")
+    if affine and not isinstance(observables, Affine):
+        observables = Affine(observables)
     episodes = [data] if isinstance(data, Dataset) else data
+    if isinstance(data, Dataset) and max(y.shape[0] for y, _ in data.iter_arrays()) < observables.offset + 2:
+        raise _no_pairs_error(observables, 0)  # before sizing anything by the observable
     acc: HDMDAccumulator | None = None
     dt: float | None = None
     bar = None

@@ -492,6 +492,81 @@ class Projected(Observable):
     def __repr__(self) -> str:
         return f"Projected({self.base!r}, projection of shape {self.projection.shape})"
 
+    def __eq__(self, other: object) -> bool:
+        # the repr prints only the shape: compare the base and every entry of the projection
+        return (
+            type(self) is type(other)
+            and self.base == other.base  # type: ignore[attr-defined]
+            and self.projection.shape == other.projection.shape  # type: ignore[attr-defined]
+            and bool(np.array_equal(self.projection, other.projection))  # type: ignore[attr-defined]
+        )
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, hash(self.base), self.projection.shape, self.projection.tobytes()))
+
+
+class Affine(Observable):
+    """Another observable followed by the constant 1: ``z = [base(y history); 1]``.
+
+    The constant feature makes the identified model affine, ``z+ = A z + B u + c``, with the
+    offset ``c`` in the last column of ``A`` and the exact row ``[0 ... 0 1]`` for the constant
+    (:meth:`shift_structure`), so the markers' offset from the origin is one Koopman mode of
+    eigenvalue exactly 1 instead of being smeared over many slow modes (``fit_hdmd(...,
+    affine=True)``).
+
+    Parameters
+    ----------
+    base : Observable
+        The lifting whose features come first (``C`` still selects ``y_t`` among them).
+    """
+
+    def __init__(self, base: Observable) -> None:
+        if not isinstance(base, Observable):
+            raise KoopmpcError(f"base must be an Observable, got {type(base).__name__}")
+        if isinstance(base, Affine):
+            raise KoopmpcError("base is already Affine: one constant feature is enough")
+        self.base = base
+        self.offset = base.offset
+
+    def n_features(self, p: int, m: int) -> int:
+        return self.base.n_features(p, m) + 1
+
+    def constant_index(self, p: int, m: int) -> int:
+        """Position of the constant feature in ``z`` (the last one)."""
+        return self.base.n_features(p, m)
+
+    def _input_window(self) -> int:
+        return self.base._input_window()
+
+    def _transform(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        z = self.base._transform(y, u)
+        return np.concatenate([z, np.ones((z.shape[0], 1))], axis=1)
+
+    def output_indices(self, p: int, m: int) -> np.ndarray:
+        return self.base.output_indices(p, m)
+
+    def shift_structure(self, p: int, m: int) -> np.ndarray:
+        n_base = self.base.n_features(p, m)
+        base = self.base.shift_structure(p, m)
+        s = np.full(n_base + 1, -1, dtype=int)
+        if base is not None:
+            b = np.asarray(base, dtype=int)
+            # the base's regressor index j >= n_base is an input: one place further here
+            s[:n_base] = np.where(b >= n_base, b + 1, b)
+        s[n_base] = n_base  # 1 -> 1
+        return s
+
+    def to_config(self) -> dict[str, Any]:
+        return {"type": "Affine", "base": self.base.to_config()}
+
+    def __repr__(self) -> str:
+        return f"Affine({self.base!r})"
+
+
+def constant_feature(observables: Observable | None, p: int, m: int) -> int | None:
+    """Index of the constant feature of an :class:`Affine` lifting (None for other liftings)."""
+    return observables.constant_index(p, m) if isinstance(observables, Affine) else None
+
 
 _REGISTRY: dict[str, Any] = {
     "Identity": lambda c: Identity(),
@@ -500,6 +575,7 @@ _REGISTRY: dict[str, Any] = {
     "Polynomial": lambda c: Polynomial(c["order"]),
     "Chain": lambda c: Chain(*[observable_from_config(s) for s in c["stages"]]),
     "Projected": lambda c: Projected(observable_from_config(c["base"]), np.asarray(c["projection"])),
+    "Affine": lambda c: Affine(observable_from_config(c["base"])),
 }
 
 
@@ -516,6 +592,7 @@ def observable_from_config(config: dict[str, Any]) -> Observable:
 
 
 __all__ = [
+    "Affine",
     "Chain",
     "Delays",
     "Identity",
@@ -524,6 +601,7 @@ __all__ = [
     "Polynomial",
     "Projected",
     "SnapshotChunk",
+    "constant_feature",
     "observable_from_config",
 ]
 

@@ -48,6 +48,9 @@ from koopmpc.spectral.spectrum import spectrum as compute_spectrum
 
 Projection = Literal["oblique", "least_squares"]
 Basis = Literal["auto", "modal", "schur"]
+Method = Literal["modes", "pod", "balanced"]
+#: The reduction methods of :func:`reduce`.
+METHODS = ("modes", "pod", "balanced")
 
 
 @dataclass(frozen=True)
@@ -65,12 +68,24 @@ def reduce(
     n_modes: int,
     data: Dataset | np.ndarray | None = None,
     *,
+    method: Method = "modes",
     by: Ranking = "power",
     projection: Projection = "oblique",
     basis: Basis = "auto",
     spectrum: Spectrum | None = None,
+    steady_state: bool = False,
 ) -> KoopmanModel:
-    """Project a Koopman model onto its ``n_modes`` most important modes (paper).
+    """Reduce a Koopman model to ``n_modes`` states: its most important modes (paper) or its data's POD.
+
+    ``method="modes"`` (default) is the paper's reduction, described below; ``method="pod"``
+    is the Galerkin projection onto the leading principal directions of the lifted training
+    data (:mod:`koopmpc.spectral.pod`), ``z_r = U_r^T z``, ``A_r = U_r^T A U_r``,
+    ``B_r = U_r^T B``, ``C_r = C U_r`` (affine models: in affine coordinates, the constant
+    kept as one state), with ``steady_state=True`` keeping the full model's steady states in
+    the subspace (the reduced model then has the full model's steady-state gain). Either way
+    the result is a real :class:`KoopmanModel` whose ``lift`` maps measurement histories
+    straight to its coordinates, and its ``fit_info`` holds its Koopman reading
+    (``eigenvalues``; :func:`koopmpc.spectral.reduced_modes` maps its modes to the outputs).
 
     Parameters
     ----------
@@ -98,6 +113,12 @@ def reduce(
     spectrum : Spectrum, optional
         A precomputed :func:`spectrum` of ``model`` (saves the eigen-decomposition when
         reducing to several sizes).
+    method : {"modes", "pod"}
+        The paper's modal truncation, or the POD Galerkin projection (``data`` required;
+        ``by``, ``projection``, ``basis`` and ``spectrum`` then do not apply).
+    steady_state : bool
+        ``method="pod"`` only: keep the full model's steady states (needs ``I - A`` invertible
+        without the constant feature; warns and ignores otherwise).
 
     Returns
     -------
@@ -144,6 +165,12 @@ def reduce(
     n_modes = positive_int(n_modes, "n_modes")
     if n_modes > n:
         raise KoopmpcError(f"n_modes must be at most the lifted dimension n = {n}, got {n_modes}")
+    if method not in METHODS:
+        raise KoopmpcError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+    if method in ("pod", "balanced"):
+        return _reduce_projection(model, n_modes, data, method, steady_state=bool(steady_state))
+    if steady_state:
+        raise KoopmpcError("steady_state=True applies to method='pod' only")
     if by not in ("power", "magnitude", "frequency"):
         raise KoopmpcError(f"by must be 'power', 'magnitude' or 'frequency', got {by!r}")
     if projection not in ("oblique", "least_squares"):
@@ -196,19 +223,14 @@ def reduce(
             stacklevel=2,
         )
     r = reduction.A.shape[0]
-    obs = model.observables
-    reduced = KoopmanModel(
-        reduction.A,
-        reduction.P @ model.B,
-        model.C @ reduction.T,
-        model.dt,
-        observables=Projected(obs, reduction.P) if obs is not None else None,
-    )
+    reduced = _projected_model(model, reduction.A, reduction.P, reduction.T)
     kept_power = None
     if spec.has_power:
         total = float(spec.power.sum())
         kept_power = float(spec.power[kept].sum() / total) if total > 0 else None
     reduced.fit_info = {
+        "method": "modes",
+        "eigenvalues": _eigen_pairs(reduced.A),
         "reduced_from_n_lift": n,
         "n_modes_requested": n_modes,
         "n_modes": r,
@@ -222,6 +244,57 @@ def reduce(
         "condition_number_modes": spec.condition_number,
         "condition_number_basis": float(np.linalg.cond(reduction.T)),
         "projector_norm": P_norm,
+    }
+    return reduced
+
+
+# ---------------------------------------------------------------------- shared
+def _projected_model(model: KoopmanModel, A_r: np.ndarray, P: np.ndarray, T: np.ndarray) -> KoopmanModel:
+    """``KoopmanModel(A_r, P B, C T)`` whose observables apply ``P`` to the full lifting."""
+    obs = model.observables
+    return KoopmanModel(A_r, P @ model.B, model.C @ T, model.dt,
+                        observables=Projected(obs, P) if obs is not None else None)
+
+
+def _eigen_pairs(A: np.ndarray) -> list[list[float]]:
+    """Eigenvalues of ``A`` as ``[re, im]`` pairs, by decreasing magnitude."""
+    lam = np.linalg.eigvals(A) if A.size else np.zeros(0, dtype=complex)
+    lam = lam[np.lexsort((-lam.imag, -np.abs(lam)))]
+    return [[float(z.real), float(z.imag)] for z in lam]
+
+
+def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, steady_state: bool) -> KoopmanModel:
+    """``method="pod"`` and ``method="balanced"`` of :func:`reduce`: ``A_r = P A T`` for a basis ``T``."""
+    from koopmpc.spectral.balanced import balanced_reduction
+    from koopmpc.spectral.pod import pod_reduction
+
+    if method == "pod":
+        if data is None:
+            raise KoopmpcError("method='pod' needs data (the training Dataset, or its lifted states) for the POD basis")
+        T, P, info = pod_reduction(model, r, data, steady_state=steady_state)
+    else:
+        if steady_state:
+            raise KoopmpcError("steady_state=True applies to method='pod' only")
+        T, P, info = balanced_reduction(model, r, data if isinstance(data, Dataset) else None)
+    A_r = P @ model.A @ T
+    reduced = _projected_model(model, A_r, P, T)
+    info["lift"] = "projection"
+    if method == "balanced" and isinstance(data, Dataset) and model.observables is not None:
+        from koopmpc.spectral.balanced import regression_lift
+
+        L = regression_lift(model, A_r, reduced.B, reduced.C, data, P)
+        reduced = KoopmanModel(A_r, reduced.B, reduced.C, model.dt, observables=Projected(model.observables, L))
+        info["lift"] = "regression"
+        info["lift_norm"] = float(np.linalg.norm(L, 2))
+    reduced.fit_info = {
+        "method": method,
+        "eigenvalues": _eigen_pairs(A_r),
+        "reduced_from_n_lift": model.n_lift,
+        "n_modes_requested": r,
+        "n_modes": r,
+        **info,
+        "projector_norm": float(np.linalg.norm(P, 2)),
+        "condition_number_basis": float(np.linalg.cond(T)),
     }
     return reduced
 

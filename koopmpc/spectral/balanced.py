@@ -1,0 +1,191 @@
+"""Balanced truncation of a lifted model, its marginal modes kept exactly.
+
+Square-root balanced truncation (Moore 1981; Antoulas, *Approximation of Large-Scale Dynamical
+Systems*, 2005, ch. 7) keeps the states that are both strongly driven by the inputs and
+strongly seen in the outputs: with the Gramians ``W_c = A W_c A^T + B B^T`` and
+``W_o = A^T W_o A + C^T C`` factored as ``W_c = L_c L_c^T``, ``W_o = L_o L_o^T`` and the SVD
+``L_o^T L_c = U Sigma V^T`` (``Sigma``: the Hankel singular values), the reduced model is
+``T_r = L_c V_r Sigma_r^{-1/2}``, ``W_r = L_o U_r Sigma_r^{-1/2}`` (``W_r^T T_r = I``). Its
+input-output error is bounded by twice the sum of the dropped Hankel singular values, so the
+reduced model keeps what a controller needs: the response of the outputs to the inputs at every
+frequency, the steady-state gain included.
+
+Gramians exist only for a stable ``A``. A Koopman model of raw coordinates has modes on or near
+the unit circle (the markers' offset: an eigenvalue ``1.0000003`` here, exactly 1 for
+``fit_hdmd(..., affine=True)``), so the marginal modes ``|lambda| >= 1 - margin`` are split off
+first: the real Schur form is reordered with them first, ``A = Q [[T11, T12], [0, T22]] Q^T``,
+and block-diagonalised by the Sylvester solution ``T11 X - X T22 = -T12``. The marginal part
+``(T11, (Q1^T - X Q2^T) B, C Q1)`` is kept exactly; the stable part ``(T22, Q2^T B,
+C (Q2 + Q1 X))`` is balanced and truncated. The reduced coordinates are
+``z_r = [(Q1^T - X Q2^T) z; W_r^T Q2^T z]``: a fixed linear map of the lifted state, so ``lift``
+still maps measurement histories straight to them.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+
+from koopmpc.errors import KoopmpcError
+
+#: Modes with ``|lambda| >= 1 - MARGINAL_MARGIN`` are kept exactly, not balanced.
+MARGINAL_MARGIN = 1e-3
+
+
+def _psd_factor(W: np.ndarray) -> np.ndarray:
+    """``L`` with ``L L^T = W`` for a symmetric positive semi-definite ``W`` (negative rounding clipped)."""
+    e, V = np.linalg.eigh(0.5 * (W + W.T))
+    return V * np.sqrt(np.maximum(e, 0.0))
+
+
+def marginal_split(A: np.ndarray, margin: float = MARGINAL_MARGIN) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                                              np.ndarray, np.ndarray]:
+    """Split ``A`` into its marginal (``|lambda| >= 1 - margin``) and stable invariant subspaces.
+
+    Returns
+    -------
+    T11 : ndarray, shape (k, k)
+        ``A`` on the marginal subspace.
+    T22 : ndarray, shape (n - k, n - k)
+        ``A`` on the stable part (strictly inside the circle of radius ``1 - margin``).
+    basis_m, basis_s : ndarray, shapes (n, k), (n, n - k)
+        ``z = basis_m x_m + basis_s x_s``.
+    proj_m : ndarray, shape (k, n)
+        ``x_m = proj_m z`` (the spectral projector's rows, ``Q1^T - X Q2^T``); the stable
+        coordinates are ``x_s = Q2^T z`` with ``Q2 = (I - Q1 Q1^T) basis_s``.
+    """
+    thr = 1.0 - float(margin)
+    T, Q, k = scipy.linalg.schur(A, output="real", sort=lambda re, im: np.hypot(re, im) >= thr)
+    Q1, Q2 = Q[:, :k], Q[:, k:]
+    if k == 0:
+        return T[:0, :0], T, Q1, Q2, np.zeros((0, A.shape[0]))
+    if k == A.shape[0]:
+        return T, T[:0, :0], Q1, Q2, Q1.T
+    X = scipy.linalg.solve_sylvester(T[:k, :k], -T[k:, k:], -T[:k, k:])
+    return T[:k, :k], T[k:, k:], Q1, Q2 + Q1 @ X, Q1.T - X @ Q2.T
+
+
+def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: float = MARGINAL_MARGIN) -> tuple[
+        np.ndarray, np.ndarray, dict[str, Any]]:
+    """Basis ``T (n, r)`` and projector ``P (r, n)`` (``P T = I``) of balanced truncation.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+    n_states : int
+        ``r``, the marginal modes included; must be at least their number.
+    data : Dataset, optional
+        Training data. When given, the stable states are truncated about the model's steady
+        state at the data's mean input (per unit of the marginal coordinates' mean), not
+        about the steady state at zero input: the dropped states then carry only deviations
+        from the operating point (for an affine model the constant's basis vector becomes
+        that steady state).
+    margin : float
+        Modes with ``|lambda| >= 1 - margin`` are kept exactly.
+
+    Returns
+    -------
+    T, P : ndarray
+    info : dict
+        ``n_marginal``, ``hankel_singular_values`` (the stable part's, leading 50),
+        ``error_bound`` (``2 sum`` of the dropped ones: a bound on the stable part's
+        ``H_inf`` error, output units per input unit).
+    """
+    A, B, C = (np.asarray(getattr(model, k), dtype=float) for k in ("A", "B", "C"))
+    n = A.shape[0]
+    T11, T22, basis_m, basis_s, proj_m = marginal_split(A, margin)
+    k = T11.shape[0]
+    if n_states < k:
+        raise KoopmpcError(f"n_modes = {n_states} is below the {k} marginal modes (|lambda| >= {1 - margin:g}) "
+                           f"that balanced truncation keeps exactly")
+    # x_s = Q2^T z on the stable subspace (basis_s = Q2 + Q1 X, Q2^T basis_s = I, Q2^T basis_m = 0)
+    proj_s = _stable_orthobasis(basis_s, basis_m).T
+    Bs, Cs = proj_s @ B, C @ basis_s
+    r_s = n_states - k
+    info: dict[str, Any] = {"n_marginal": int(k)}
+    if T22.shape[0] == 0 or r_s == 0:
+        T_r, W_r, hsv = np.zeros((n - k, 0)), np.zeros((n - k, 0)), np.zeros(0)
+    else:
+        Wc = scipy.linalg.solve_discrete_lyapunov(T22, Bs @ Bs.T)
+        Wo = scipy.linalg.solve_discrete_lyapunov(T22.T, Cs.T @ Cs)
+        Lc, Lo = _psd_factor(Wc), _psd_factor(Wo)
+        U, hsv, Vt = np.linalg.svd(Lo.T @ Lc)
+        if r_s > int(np.sum(hsv > hsv[0] * 1e-14)):
+            raise KoopmpcError(f"n_modes = {n_states}: the stable part has only {int(np.sum(hsv > hsv[0] * 1e-14))} "
+                               f"states of nonzero Hankel singular value besides the {k} marginal modes")
+        scale = 1.0 / np.sqrt(hsv[:r_s])
+        T_r, W_r = Lc @ Vt[:r_s].T * scale, Lo @ U[:, :r_s] * scale
+    info["hankel_singular_values"] = [float(s) for s in hsv[:50]]
+    info["error_bound"] = float(2.0 * hsv[r_s:].sum()) if hsv.size else 0.0
+    info["centred"] = False
+    if data is not None and k > 0 and T22.shape[0] > 0:
+        from koopmpc.data import Dataset
+        from koopmpc.spectral.pod import lifted_gram
+
+        if isinstance(data, Dataset):
+            _, total, count = lifted_gram(model, data)
+            u_mean = data.u[np.isfinite(data.u).all(axis=1)].mean(axis=0)
+            x_m = proj_m @ (total / count)
+            if float(x_m @ x_m) > 0:
+                # the stable coordinates' steady state at the mean input, carried by the marginal ones
+                c_s = np.linalg.solve(np.eye(T22.shape[0]) - T22, Bs @ u_mean)
+                delta = np.outer(c_s, x_m) / float(x_m @ x_m)  # (n - k, k): delta x_m_mean = c_s
+                basis_m = basis_m + basis_s @ delta
+                proj_s = proj_s - delta @ proj_m
+                info["centred"] = True
+    T = np.hstack([basis_m, basis_s @ T_r])
+    P = np.vstack([proj_m, W_r.T @ proj_s])
+    return T, P, info
+
+
+def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarray, data: Any,
+                    P: np.ndarray) -> np.ndarray:
+    """The linear map ``L (r, n)`` from lifted states to reduced states that best explains the outputs.
+
+    Minimises, over the snapshot pairs of ``data``, the reduced model's error in the current
+    and the next output from ``x_t = L z_t``,
+    ``sum_t ||y_t - C_r L z_t||^2 + ||y_{t+1} - C_r (A_r L z_t + B_r u_t)||^2``: a least-squares
+    state estimate from the measured history (the oblique projector ``P`` of a balanced
+    truncation amplifies whatever the data hold in weakly controllable directions). Rows of
+    ``P`` that read the constant feature of an affine lifting alone are kept, so the constant
+    stays exact. With ``M = [C_r; C_r A_r]`` the normal equations are
+    ``(M^T M) L (Z^T Z) = C_r^T Y^T Z + (C_r A_r)^T (Y_+ - U B_r^T C_r^T)^T Z``.
+
+    Returns
+    -------
+    ndarray, shape (r, n)
+    """
+    from koopmpc.observables import constant_feature
+
+    obs = model.observables
+    n = model.n_lift
+    G, Hy, Hn = np.zeros((n, n)), np.zeros((n, C_r.shape[0])), np.zeros((n, C_r.shape[0]))
+    CB = C_r @ B_r
+    for ch in obs.snapshot_chunks(data):
+        G += ch.Z.T @ ch.Z
+        Hy += ch.Z.T @ ch.Y
+        Hn += ch.Z.T @ (ch.Y_next - ch.U @ CB.T)
+    M1, M2 = C_r, C_r @ A_r
+    lhs = M1.T @ M1 + M2.T @ M2
+    rhs = M1.T @ Hy.T + M2.T @ Hn.T  # (r, n)
+    d = np.sqrt(np.maximum(np.diag(G), np.finfo(float).tiny))
+    Gs = G / d[:, None] / d[None, :] + 1e-10 * np.eye(n)  # Jacobi-scaled, a whisker of ridge
+    L = scipy.linalg.solve(Gs, (scipy.linalg.lstsq(lhs, rhs)[0] / d[None, :]).T, assume_a="pos").T / d[None, :]
+    c = constant_feature(obs, model.n_outputs, model.n_inputs)
+    if c is not None:
+        e_c = np.zeros(n)
+        e_c[c] = 1.0
+        fixed = np.flatnonzero(np.all(np.isclose(P, e_c[None, :], atol=1e-12), axis=1))
+        L[fixed] = P[fixed]
+    return L
+
+
+def _stable_orthobasis(basis_s: np.ndarray, basis_m: np.ndarray) -> np.ndarray:
+    """``Q2``: the orthonormal Schur basis of the stable subspace's complement coordinates.
+
+    ``basis_s = Q2 + Q1 X`` with ``Q1 = basis_m`` orthonormal and ``Q1^T Q2 = 0``, so
+    ``Q2 = (I - Q1 Q1^T) basis_s``.
+    """
+    return basis_s - basis_m @ (basis_m.T @ basis_s)
