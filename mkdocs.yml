@@ -8,6 +8,8 @@ nav:
   - Installation: installation.md
   - Tutorial (the paper, step by step): tutorial.md
   - Theory in brief: theory.md
+  - Architecture: architecture.md
+  - The simulated arm: plant.md
   - Your own robot's data: own-data.md
   - Reproduction results: reproduction.md
   - Closed-loop control: closed_loop.md
