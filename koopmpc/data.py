@@ -390,7 +390,7 @@ class Dataset:
             raise ModelFileError(f"{where(path)} has the columns {dups} more than once; which to use is ambiguous")
         missing = [c for c in wanted if c not in header]
         if missing:
-            raise KoopmpcError(f"columns {missing} not found in {where(path)}; its columns are {header}")
+            raise ModelFileError(f"columns {missing} not found in {where(path)}; its columns are {header}")
 
         def column(name: str) -> np.ndarray:
             j = header.index(name)

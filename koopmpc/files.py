@@ -225,14 +225,14 @@ class OutputFolder:
         for parent in [self.root, *self.root.parents]:
             if parent.exists() and not parent.is_dir():
                 raise KoopmpcError(f"--out {str(self.root)!r}: {str(parent)!r} is a file, not a folder")
-        missing = [p for p in [self.root, *self.root.parents] if not p.exists()]
+        self._created = [p for p in [self.root, *self.root.parents] if not p.exists()]
         try:
             self.root.mkdir(parents=True, exist_ok=True)
-            self._created = missing
             fd, tmp = _temp_path(self.root / "write-test")
             os.close(fd)
             tmp.unlink()
         except OSError as exc:
+            self.discard_if_empty()
             raise KoopmpcError(f"--out {str(self.root)!r} is not a writable folder: {_os_reason(exc)}") from exc
         return self
 
