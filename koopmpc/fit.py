@@ -67,9 +67,7 @@ class HDMDAccumulator:
     def __post_init__(self) -> None:
         p, m = self.n_outputs, self.n_inputs
         n = self.observables.n_features(p, m)
-        # Gram matrix and one working copy of it (scaling, factorisation), before allocating anything
-        check_allocation(16.0 * (n + m) ** 2, f"HDMD with {self.observables!r} on {p} outputs and {m} inputs "
-                         f"({n + m:,} regressors)", "use fewer observables (e.g. fewer delays)")
+        _check_memory(self.observables, p, m)  # before allocating anything
         self.n_lift = n
         shift = self.observables.shift_structure(p, m) if self.exploit_structure else None
         self.shift = np.full(n, -1, dtype=int) if shift is None else np.asarray(shift, dtype=int)
@@ -279,6 +277,13 @@ def _no_pairs_error(observables: Observable, n_dropped: int) -> KoopmpcError:
     )
 
 
+def _check_memory(observables: Observable, p: int, m: int) -> None:
+    """Room for the Gram matrix of ``observables`` and one working copy of it (scaling, factorisation)."""
+    n = observables.n_features(p, m)
+    check_allocation(16.0 * (n + m) ** 2, f"HDMD with {observables!r} on {p} outputs and {m} inputs "
+                     f"({n + m:,} regressors)", "use fewer observables (e.g. fewer delays)")
+
+
 def _check_scale(y: np.ndarray, u: np.ndarray, data: Dataset) -> None:
     """Refuse data so large that the sums of products of samples would overflow; names the column."""
     limit = np.sqrt(np.finfo(float).max / (16.0 * max(y.shape[0], 1)))
@@ -466,6 +471,8 @@ def fit_hdmd(
     episodes = [data] if isinstance(data, Dataset) else data
     if isinstance(data, Dataset) and max(y.shape[0] for y, _ in data.iter_arrays()) < observables.offset + 2:
         raise _no_pairs_error(observables, 0)  # before sizing anything by the observable
+    if isinstance(data, Dataset):
+        _check_memory(observables, data.n_outputs, data.n_inputs)  # before the progress bar starts
     acc: HDMDAccumulator | None = None
     dt: float | None = None
     bar = None
