@@ -127,3 +127,44 @@ def test_mat_cell_array_of_episodes(tmp_path):
     with pytest.raises(KoopmpcError, match="dt"):
         Dataset.from_mat(tmp_path / "one.mat")
     assert Dataset.from_mat(tmp_path / "one.mat", dt=0.1).n_samples == 5
+
+
+def test_csv_round_trip_is_exact_at_the_paper_rate(tmp_path):
+    rng = np.random.default_rng(5)
+    d = Dataset.concat([Dataset(rng.normal(size=(400, 2)) * 1e3, rng.uniform(size=(400, 1)), 1 / 30),
+                        Dataset(rng.normal(size=(300, 2)), rng.uniform(size=(300, 1)), 1 / 30)])
+    back = Dataset.from_csv(d.to_csv(tmp_path / "d.csv"), output_columns=["y0", "y1"], input_columns=["u0"],
+                            time_column="t_s", episode_column="episode")
+    assert back.dt == 1 / 30  # exactly, not 0.033333
+    np.testing.assert_array_equal(back.y, d.y)
+    np.testing.assert_array_equal(back.u, d.u)
+    assert Dataset.concat([d, back]).n_episodes == 4
+    # a hand-written time column (decimal steps) still gives its median step
+    (tmp_path / "h.csv").write_text("t,y,u\n0.0,1,0\n0.1,2,0\n0.2,3,0\n0.3,4,0\n")
+    assert Dataset.from_csv(tmp_path / "h.csv", output_columns=["y"], input_columns=["u"],
+                            time_column="t").dt == pytest.approx(0.1)
+
+
+def test_csv_duplicate_headers_and_bad_bytes_are_refused(tmp_path):
+    (tmp_path / "dup.csv").write_text("y,y,u\n1,2,0\n3,4,0\n")
+    with pytest.raises(ModelFileError, match=r"columns \['y'\] more than once"):
+        Dataset.from_csv(tmp_path / "dup.csv", output_columns=["y"], input_columns=["u"], dt=0.1)
+    (tmp_path / "latin1.csv").write_bytes("y,u\n1,0\n2,0\n# caf\u00e9\n".encode("latin-1"))
+    with pytest.raises(ModelFileError, match="is not UTF-8 text"):
+        Dataset.from_csv(tmp_path / "latin1.csv", output_columns=["y"], input_columns=["u"], dt=0.1)
+    (tmp_path / "bom.csv").write_bytes(b"\xef\xbb\xbfy,u\n1,0\n2,0\n")  # a byte-order mark is fine
+    assert Dataset.from_csv(tmp_path / "bom.csv", output_columns=["y"], input_columns=["u"], dt=0.1).n_samples == 2
+    (tmp_path / "short.csv").write_text("y,u\n1,0\n2\n")
+    with pytest.raises(ModelFileError, match="field 'u': row 3 is missing"):
+        Dataset.from_csv(tmp_path / "short.csv", output_columns=["y"], input_columns=["u"], dt=0.1)
+    with pytest.raises(KoopmpcError, match="unique"):
+        Dataset(np.zeros((3, 2)), np.zeros((3, 1)), 0.1, output_names=["a", "a"]).to_csv(tmp_path / "x.csv")
+
+
+def test_complex_input_is_refused_not_truncated():
+    from koopmpc import KoopmanModel
+
+    with pytest.raises(KoopmpcError, match="y must be real"):
+        Dataset(np.ones((5, 2)) * (1 + 1j), np.zeros((5, 1)), 0.1)
+    with pytest.raises(KoopmpcError, match="A must be real"):
+        KoopmanModel(np.eye(2) * 0.5j, np.ones((2, 1)), np.eye(2), 0.1)
