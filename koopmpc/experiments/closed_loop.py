@@ -46,6 +46,7 @@ from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.estimation.kalman import LiftedKalmanFilter, fill_missing_history
 from koopmpc.estimation.noise import estimate_process_noise
 from koopmpc.experiments.poses import DEFAULT_Q_PER_MM2, STEADY_WINDOW_S, write_rows_csv
+from koopmpc.files import write_text_atomic
 from koopmpc.loop import LoopResult, run_closed_loop, run_open_loop
 
 __all__ = [
@@ -1438,7 +1439,7 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
     # ---------------------------------------------------------------- files and figures
     write_rows_csv(out / "closed_loop_runs.csv", [r.summary() for r in all_runs])
     figures = _figures(ctx, out, poses, keys, main_runs, tracking, push_runs, push_start, quick)
-    (out / "closed_loop.json").write_text(json.dumps(to_jsonable({
+    write_text_atomic(out / "closed_loop.json", json.dumps(to_jsonable({
         "poses": summary_poses, "targets": targets, "timing": timing, "ablation": ablation_summary,
         "tracking": track_summary, "disturbance": push_summary, "settings": settings, "figures": figures,
     }), indent=2))

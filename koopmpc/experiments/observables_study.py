@@ -18,6 +18,7 @@ import numpy as np
 
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.files import atomic_open
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays, Monomials, Observable
 
@@ -130,7 +131,7 @@ class ObservablesStudy:
 
         keys = ["label", "family", "size", "n_lift", "n_samples", "rms", "aggregate", "median", "rmse_mm",
                 "n_pairs", "n_stationary", "rank", "fit_s", "reason"]
-        with open(path, "w", newline="") as fh:
+        with atomic_open(path, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
             w.writeheader()
             for r in self.rows:

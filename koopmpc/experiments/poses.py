@@ -49,6 +49,7 @@ from koopmpc.control.input_map import InputMap
 from koopmpc.control.lqr import LQR
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.files import atomic_open, write_text_atomic
 from koopmpc.loop import LoopResult, run_open_loop
 
 __all__ = [
@@ -933,7 +934,7 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
     _write_error_curves(out / "poses_lqr_errors.csv", runs)
     from koopmpc._json import to_jsonable
 
-    (out / "poses_lqr.json").write_text(json.dumps(to_jsonable({
+    write_text_atomic(out / "poses_lqr.json", json.dumps(to_jsonable({
         "poses": {k: p.as_dict() for k, p in poses.items()},
         "runs": rows, "failures": failures,
         "settings": {"Q_per_mm2": DEFAULT_Q_PER_MM2, "R_per_duty2": R0, "seconds": seconds,
@@ -1009,7 +1010,7 @@ def write_rows_csv(path: Path, rows: list[dict[str, Any]]) -> Path:
     keys: list[str] = []
     for r in rows:
         keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as fh:
+    with atomic_open(path, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=keys)
         writer.writeheader()
         for r in rows:
@@ -1035,10 +1036,10 @@ def _write_error_curves(path: Path, runs: Mapping[str, Mapping[str, Mapping[str,
                 columns.append((f"{pose}_{key}_{variant}_mm", r.error_mm))
                 dt = r.dt
     if not columns:
-        path.write_text("")
+        write_text_atomic(path, "")
         return path
     n = max(col.size for _, col in columns)
-    with open(path, "w", newline="") as fh:
+    with atomic_open(path, "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["t_s", *(name for name, _ in columns)])
         for i in range(n):
