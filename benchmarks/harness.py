@@ -438,10 +438,10 @@ def write_results(doc: dict[str, Any], out_dir: str | Path, *, directory: str | 
             entry["figures"] = [os.path.relpath(p, out_dir) for p in paths or []]
         except Exception:  # tables matter more than pictures
             entry["plot_error"] = traceback.format_exc(limit=4)
-    json_path = out_dir / "results.json"
-    json_path.write_text(json.dumps(_jsonable(doc), indent=2) + "\n")
-    md_path = out_dir / "results.md"
-    md_path.write_text(results_markdown(doc))
+    from koopmpc.files import write_text_atomic
+
+    json_path = write_text_atomic(out_dir / "results.json", json.dumps(_jsonable(doc), indent=2) + "\n")
+    md_path = write_text_atomic(out_dir / "results.md", results_markdown(doc))
     return {"json": json_path, "markdown": md_path, "figures": fig_dir}
 
 
