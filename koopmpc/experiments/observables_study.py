@@ -12,7 +12,8 @@ import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -21,6 +22,9 @@ from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.files import atomic_open
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays, Monomials, Observable
+
+if TYPE_CHECKING:
+    from koopmpc.parallel import Executor
 
 
 def make_observable(family: str, size: int) -> Observable:
@@ -125,7 +129,7 @@ class ObservablesStudy:
             out[str(r["size"])] = best[metric]
         return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
 
-    def to_csv(self, path: Any) -> None:
+    def to_csv(self, path: str | Path) -> None:
         """Write every row to CSV."""
         import csv
 
@@ -145,7 +149,7 @@ def run_observables_study(
     delays: Sequence[int] = tuple(range(11)),
     monomial_orders: Sequence[int] = tuple(range(1, 12)),
     sample_counts: Sequence[int] = (2000, 4000, 8000, 16000, 27000),
-    executor: Any = None,
+    executor: Executor | None = None,
     label: str = "",
 ) -> ObservablesStudy:
     """Run the paper's study: every observable at every training size.

@@ -17,6 +17,7 @@ import math
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from koopmpc._validation import as_array
 from koopmpc.data import Dataset
@@ -311,7 +312,7 @@ class HelicalArm:
                 y.reshape(_N_MARKERS, 3)[lost] = np.nan
         return y
 
-    def _command(self, u: Any, name: str) -> np.ndarray:
+    def _command(self, u: ArrayLike, name: str) -> np.ndarray:
         arr = as_array(u, name, ndim=1)
         if arr.shape == (N_MUSCLES,):
             return np.concatenate([arr, 1.0 - arr])
@@ -322,7 +323,7 @@ class HelicalArm:
             f"({2 * N_MUSCLES},) (inlets then exhausts), got {arr.shape}"
         )
 
-    def step(self, u: Any) -> np.ndarray:
+    def step(self, u: ArrayLike) -> np.ndarray:
         """Hold the valve command ``u`` for one sample; return the measurement after it.
 
         Parameters
@@ -350,7 +351,7 @@ class HelicalArm:
         self._last_y = self._measure()
         return self._last_y.copy()
 
-    def run(self, U: Any) -> Dataset:
+    def run(self, U: ArrayLike) -> Dataset:
         """Apply the inputs ``U`` one sample each, from the current state.
 
         ``y[t]`` of the result is the measurement taken *before* ``U[t]`` is applied; ``y[0]``
@@ -371,7 +372,7 @@ class HelicalArm:
         """
         return self.run_with_states(U, record=False)[0]
 
-    def run_with_states(self, U: Any, *, record: bool = True) -> tuple[Dataset, dict[str, np.ndarray]]:
+    def run_with_states(self, U: ArrayLike, *, record: bool = True) -> tuple[Dataset, dict[str, np.ndarray]]:
         """:meth:`run`, also returning the true internal state at each measurement.
 
         Returns
