@@ -189,6 +189,14 @@ class KoopmanModel:
         """The paper's e_RMS with its robust companions (aggregate ratio, median, RMSE)."""
         return one_step_error(self, data)
 
+    def prediction_errors(self, data: Dataset, horizons: Any = 30, *, stride: int = 1, output_range: Any = None) -> Any:
+        """Open-loop multi-step prediction error per horizon, in output units and normalised by the
+        outputs' range (see :func:`koopmpc.prediction.prediction_errors`; returns its
+        :class:`~koopmpc.prediction.PredictionErrors`)."""
+        from koopmpc.prediction import prediction_errors
+
+        return prediction_errors(self, data, horizons, stride=stride, output_range=output_range)
+
     def to_statespace(self) -> Any:
         """A python-control discrete-time ``StateSpace`` (needs python-control: ``pip install control``,
         also part of the ``all`` extra)."""
