@@ -1,4 +1,4 @@
-"""The ``koopmpc`` command: simulate, fit, analyze, control, reproduce, bench.
+"""The ``koopmpc`` command: simulate, fit, analyze, control, reproduce, export, bench.
 
 User mistakes (a missing or damaged file, a bad option value, an unusable ``--out``, a size that
 does not fit in memory) end with one clear line on stderr and exit status 2, not a traceback; a
@@ -168,6 +168,12 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export(args: argparse.Namespace) -> int:
+    from koopmpc.export.cli import run_export_command
+
+    return run_export_command(args)
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from koopmpc.cli_bench import run_bench
 
@@ -237,6 +243,16 @@ def build_parser() -> argparse.ArgumentParser:
                    "starts a local cluster)")
     _add_common(p)
     p.set_defaults(func=cmd_reproduce)
+
+    p = sub.add_parser("export", help="export a model's closed-loop controller as a C99 library (docs/embedded.md)")
+    p.add_argument("model", type=Path, help="model file (.npz) from `koopmpc fit`")
+    p.add_argument("--data", type=Path, required=True,
+                   help="a recording (.npz) the model was not fitted on: the filter's noise levels")
+    p.add_argument("--horizon", type=int_at_least(1), default=30, help="MPC horizon in samples (default 30)")
+    p.add_argument("--du-max", type=float_in(0, open_low=True), default=None, help="rate limit per sample (duty)")
+    p.add_argument("--no-build", action="store_true", help="only write the sources (do not compile and check them)")
+    _add_common(p, out_default="controller_c")
+    p.set_defaults(func=cmd_export, inputs=("model", "data"))
 
     p = sub.add_parser("bench", help="run the benchmark suite (solvers, fit, plant, filter)")
     try:

@@ -22,6 +22,9 @@ Backends
 ``"clarabel"``  interior-point method on sparse data; no warm start, high accuracy (1e-9 here).
 ``"cvxpy"``     a DPP-parametrised cvxpy problem solved by any cvxpy solver (Clarabel by default):
                 slow, but its ``problem`` and ``x`` are exposed so users can add constraints.
+``"kqp"``       Goldfarb-Idnani dual active-set method on the precomputed inverse Cholesky factor of
+                the dense Hessian, keeping its active set between solves: the solver inside the C
+                library of :func:`koopmpc.export.export_c` (compiled on first use, needs a C compiler).
 
 Measured per-step times are in ``benchmarks/bench_mpc.py``.
 """
@@ -536,14 +539,28 @@ class CvxpySolver:
 
 
 # ---------------------------------------------------------------------------- factory
+class KQPBackend:
+    """``"kqp"``: the dual active-set solver of the exported C controller (:mod:`koopmpc.export.qp_backend`).
+
+    Exact like DAQP and warm-started from its own active set; compiled with the system C compiler
+    on first use. Measured against DAQP in ``benchmarks/bench_export.py``.
+    """
+
+    def __new__(cls, **options: Any) -> Any:
+        from koopmpc.export.qp_backend import KQPSolver  # loaded on use only: needs a C compiler
+
+        return KQPSolver(**options)
+
+
 BACKENDS: dict[str, type] = {
     "daqp": DAQPSolver,
     "osqp": OSQPSolver,
     "clarabel": ClarabelSolver,
     "cvxpy": CvxpySolver,
+    "kqp": KQPBackend,
 }
 
-SolverName = Literal["daqp", "osqp", "clarabel", "cvxpy"]
+SolverName = Literal["daqp", "osqp", "clarabel", "cvxpy", "kqp"]
 
 
 def make_solver(solver: str | QPSolver, **options: Any) -> QPSolver:

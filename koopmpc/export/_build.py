@@ -18,7 +18,7 @@ TEMPLATES = Path(__file__).resolve().parent / "templates"
 
 #: Flags of the shared library that :func:`koopmpc.export.load_c` builds (``-march=native``: the
 #: library runs on the machine that built it).
-DEFAULT_CFLAGS = ("-std=c99", "-O3", "-march=native", "-fPIC", "-Wall", "-Wextra")
+DEFAULT_CFLAGS = ("-std=c99", "-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-Wall", "-Wextra")
 
 
 class CompilerNotFoundError(KoopmpcError):

@@ -8,8 +8,9 @@ one controller is precomputed here and written to ``kmpc_data.h`` (sizes) and ``
   the rest output and the model's steady-state output map for channels never seen;
 * the filter: ``x+ = F x + G u`` split into exact copies (the delay shift and the constant
   disturbance, no arithmetic) and dense rows (the ``p`` identified rows of a delay model), the
-  measurement map ``H = [C, I]`` in compressed rows, the full gain ``K``, and ``P H'`` and
-  ``H P H' + R`` for the gain of a pattern of lost markers;
+  measurement map ``H = [C, I]`` on its nonzero columns, the full gain ``K = P H' S^-1`` and
+  ``S^-1 = (H P H' + R)^-1``, from which the exact gain of any pattern of lost markers follows
+  with a Cholesky factorisation of the lost entries' block of ``S^-1`` (``kmpc.c``);
 * the MPC: the unconstrained minimiser of the condensed QP, ``-H^-1 q``, as one matrix
   ``W = -H^-1 [q_z q_y q_u]`` and vector ``w0 = -H^-1 q_0`` (so the linear term and the first
   solve of the QP are one matrix-vector product), the solver's factor ``L^-T`` of ``H = L L'``,
@@ -35,6 +36,8 @@ __all__ = ["controller_data", "write_library"]
 
 _BIG = 1e30
 SOURCES = ("kqp.h", "kqp.c", "kmpc.h", "kmpc.c", "Makefile", "CMakeLists.txt", "example_loop.c", "kmpc_bench.c")
+#: Every file :func:`koopmpc.export.export_c` writes (``build/`` holds what :func:`load_c` compiles).
+OUTPUT_FILES = (*SOURCES, "kmpc_data.h", "kmpc_data.c", "kmpc_meta.json")
 
 
 def _lift_structure(model: Any) -> dict[str, Any]:
@@ -103,6 +106,9 @@ def controller_data(controller: Any) -> dict[str, Any]:
     est._steady_state_prior()
     K, PHt, S = np.asarray(est._gain_full), np.asarray(est._PHt), np.asarray(est._S)
     na = F.shape[0]
+    Sinv = sla.cho_solve(sla.cho_factor(S, lower=True), np.eye(p))
+    Sinv = 0.5 * (Sinv + Sinv.T)
+    del PHt  # K = P H' S^-1 and S^-1 give every pattern's gain (kmpc.c, filter_correct)
 
     # prediction: rows that copy one entry (delay shift, constant disturbance), the rest dense
     nnz = (F != 0).sum(axis=1)
@@ -110,7 +116,8 @@ def controller_data(controller: Any) -> dict[str, Any]:
     copy_dst = np.flatnonzero(copy)
     copy_src = F[copy_dst].argmax(axis=1)
     dense = np.flatnonzero(~copy)
-    h_ptr, h_idx, h_val = csr_rows(H, na)
+    h_cols = np.flatnonzero(H.any(axis=0))
+    f_cols = np.flatnonzero(F[dense].any(axis=0))
 
     # the model's steady-state output for a held input (channels never seen at reset)
     Xss, *_ = np.linalg.lstsq(np.eye(n) - A, B, rcond=None)
@@ -137,19 +144,20 @@ def controller_data(controller: Any) -> dict[str, Any]:
         "NV": nv, "NR": int(r_ptr.size - 1), "NQP": 1, "HISTORY": int(model.observables.history_length),
         "NDELAYS": lift["n_delays"], "INPUT_DELAYS": lift["input_delays"],
         "NBASE": (lift["n_delays"] + 1) * p + lift["input_delays"] * mb,
-        "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size), "NCOPY": int(copy_dst.size),
+        "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
+        "NCOPY": int(copy_dst.size), "NHCOLS": int(h_cols.size), "NFCOLS": int(f_cols.size),
         "DIST": 1 if kind == "output" else 0,
     }  # fmt: skip
     real, integer = "kqp_real", "int"
     arrays: dict[str, tuple[str, np.ndarray]] = {
         "copy_dst": (integer, copy_dst), "copy_src": (integer, copy_src), "F_rows": (integer, dense),
-        "F_dense": (real, F[dense]), "G_dense": (real, G[dense]),
-        "H_ptr": (integer, h_ptr), "H_idx": (integer, h_idx), "H_val": (real, h_val),
-        "K": (real, K), "PHt": (real, PHt.T), "S": (real, S),
+        "F_cols": (integer, f_cols), "F_dense": (real, F[np.ix_(dense, f_cols)].T), "G_dense": (real, G[dense].T),
+        "H_cols": (integer, h_cols), "H_dense": (real, H[:, h_cols].T),
+        "K": (real, K.T), "Sinv": (real, Sinv),
         "steady_gain": (real, steady), "rest_output": (real, np.nan_to_num(rest, nan=0.0)),
         "rest_known": (integer, np.isfinite(rest).astype(int)),
         "projection": (real, lift["projection"] if lift["projection"] is not None else np.zeros(1)),
-        "qp0_J0": (real, np.asfortranarray(J0).ravel(order="F")), "qp0_W": (real, W), "qp0_w0": (real, w0),
+        "qp0_J0": (real, np.asfortranarray(J0).ravel(order="F")), "qp0_W": (real, W.T), "qp0_w0": (real, w0),
         "rate_ptr": (integer, r_ptr), "rate_idx": (integer, r_idx if r_idx.size else np.zeros(1, int)),
         "rate_val": (real, r_val if r_val.size else np.zeros(1)),
         "rate_lo": (real, rl if rl.size else np.zeros(1)), "rate_hi": (real, ru if ru.size else np.zeros(1)),

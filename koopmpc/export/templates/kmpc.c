@@ -11,7 +11,28 @@
 #endif
 #define KMPC_BIG ((kmpc_real)1e30)
 
-static int finite(kmpc_real v) { return v == v && v < KMPC_BIG && v > -KMPC_BIG; }
+static int kmpc_finite(kmpc_real v) { return v == v && v < KMPC_BIG && v > -KMPC_BIG; }
+
+/* a' b with independent partial sums: the compiler vectorises them (no reassociation of one long
+ * chain is needed) and enough of them are in flight to hide the multiply-add latency */
+static kmpc_real dot(const kmpc_real *a, const kmpc_real *b, int n)
+{
+    kmpc_real acc[32], t = 0;
+    int j = 0, k;
+    if (n >= 64) {
+        for (k = 0; k < 32; ++k) acc[k] = 0;
+        for (; j + 32 <= n; j += 32)
+            for (k = 0; k < 32; ++k) acc[k] += a[j + k] * b[j + k];
+        for (k = 0; k < 8; ++k) acc[k] = (acc[k] + acc[k + 8]) + (acc[k + 16] + acc[k + 24]);
+    } else {
+        for (k = 0; k < 8; ++k) acc[k] = 0;
+    }
+    for (; j + 8 <= n; j += 8)
+        for (k = 0; k < 8; ++k) acc[k] += a[j + k] * b[j + k];
+    t = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for (; j < n; ++j) t += a[j] * b[j];
+    return t;
+}
 
 size_t kmpc_workspace_bytes(void) { return sizeof(kmpc_t); }
 
@@ -55,72 +76,85 @@ static void model_input(const kmpc_real *u, kmpc_real *um)
 }
 
 /* ------------------------------------------------------------------ filter */
-static void filter_predict(kmpc_t *c, const kmpc_real *um)
+/* y (rows) += A x with A column-major (rows, cols): every column is one vectorised multiply-add */
+static void gemv_cols(const kmpc_real *A, int rows, int cols, const kmpc_real *x, kmpc_real *y)
 {
     int i, j;
-    const kmpc_real *x = c->x;
-    for (i = 0; i < KMPC_NCOPY; ++i) c->xn[kmpc_copy_dst[i]] = x[kmpc_copy_src[i]];
-    for (i = 0; i < KMPC_NDENSE; ++i) {
-        const kmpc_real *row = kmpc_F_dense + (size_t)i * KMPC_NA;
-        const kmpc_real *g = kmpc_G_dense + (size_t)i * KMPC_MB;
-        kmpc_real t = 0;
-        for (j = 0; j < KMPC_NA; ++j) t += row[j] * x[j];
-        for (j = 0; j < KMPC_MB; ++j) t += g[j] * um[j];
-        c->xn[kmpc_F_rows[i]] = t;
+    for (j = 0; j < cols; ++j) {
+        const kmpc_real *col = A + (size_t)j * rows;
+        kmpc_real xj = x[j];
+        if (xj == 0) continue;
+        for (i = 0; i < rows; ++i) y[i] += col[i] * xj;
     }
+}
+
+static void filter_predict(kmpc_t *c, const kmpc_real *um)
+{
+    int i;
+    for (i = 0; i < KMPC_NDENSE; ++i) c->dense[i] = 0;
+    for (i = 0; i < KMPC_NFCOLS; ++i) c->xn[i] = c->x[kmpc_F_cols[i]]; /* the columns that are not zero */
+    gemv_cols(kmpc_F_dense, KMPC_NDENSE, KMPC_NFCOLS, c->xn, c->dense);
+    gemv_cols(kmpc_G_dense, KMPC_NDENSE, KMPC_MB, um, c->dense);
+    for (i = 0; i < KMPC_NCOPY; ++i) c->xn[kmpc_copy_dst[i]] = c->x[kmpc_copy_src[i]];
+    for (i = 0; i < KMPC_NDENSE; ++i) c->xn[kmpc_F_rows[i]] = c->dense[i];
     memcpy(c->x, c->xn, sizeof(c->x));
 }
 
-/* correct with the finite entries of y; returns 0, or -1 if C P C' + R of the pattern is not definite */
+/* Correct with the finite entries s of y: x += K_s e_s with K_s = (P H')[:, s] ((H P H' + R)[s, s])^-1,
+ * the exact gain of the pattern (as the Python filter). With T = (H P H' + R)^-1 and K = P H' T the full
+ * gain, K_s e_s = K e' where e' is the innovation with the lost entries l set to -v, v = T_ll^-1 (T e0)_l
+ * (e0: zeros at l): the Schur complement of T_ll in T is (S_ss)^-1. So a sample with k lost markers
+ * costs the full update plus a k x k Cholesky factorisation. Returns 0, or -1 if T_ll is not definite. */
 static int filter_correct(kmpc_t *c, const kmpc_real *y)
 {
-    int i, j, k, ns = 0;
+    int i, j, k, ns = 0, nl = 0;
+    kmpc_real *e = c->e;
+    /* e = y - H x over the columns of H that are not zero */
+    for (i = 0; i < KMPC_P; ++i) c->w[i] = 0;
+    for (j = 0; j < KMPC_NHCOLS; ++j) {
+        const kmpc_real *col = kmpc_H_dense + (size_t)j * KMPC_P;
+        kmpc_real xj = c->x[kmpc_H_cols[j]];
+        for (i = 0; i < KMPC_P; ++i) c->w[i] += col[i] * xj;
+    }
     for (i = 0; i < KMPC_P; ++i) {
-        kmpc_real t;
-        if (!finite(y[i])) continue;
-        t = y[i];
-        for (k = kmpc_H_ptr[i]; k < kmpc_H_ptr[i + 1]; ++k) t -= kmpc_H_val[k] * c->x[kmpc_H_idx[k]];
-        c->seen[ns] = i;
-        c->e[ns++] = t;
+        if (!kmpc_finite(y[i])) {
+            e[i] = 0;
+            c->seen[KMPC_P - 1 - nl++] = i; /* lost entries, from the end */
+            continue;
+        }
+        e[i] = y[i] - c->w[i];
+        ++ns;
     }
     c->status.n_seen = ns;
     if (ns == 0) return 0;
-    if (ns == KMPC_P) { /* x += K e */
-        for (i = 0; i < KMPC_NA; ++i) {
-            const kmpc_real *row = kmpc_K + (size_t)i * KMPC_P;
-            kmpc_real t = 0;
-            for (j = 0; j < KMPC_P; ++j) t += row[j] * c->e[j];
-            c->x[i] += t;
-        }
-        return 0;
-    }
-    /* lost markers: w = S_ss^-1 e_s by Cholesky of S_ss = (C P C' + R)[s, s]; x += (P C')[:, s] w */
-    for (i = 0; i < ns; ++i)
-        for (j = 0; j <= i; ++j) {
-            kmpc_real t = kmpc_S[c->seen[i] * KMPC_P + c->seen[j]];
-            for (k = 0; k < j; ++k) t -= c->Ls[i * KMPC_P + k] * c->Ls[j * KMPC_P + k];
-            if (i == j) {
-                if (!(t > 0)) return -1;
-                c->Ls[i * KMPC_P + i] = KMPC_SQRT(t);
-            } else {
-                c->Ls[i * KMPC_P + j] = t / c->Ls[j * KMPC_P + j];
+    if (nl) {
+        const int *lost = c->seen + KMPC_P - nl;
+        kmpc_real *L = c->Ls, *g = c->w;
+        for (i = 0; i < nl; ++i) g[i] = dot(kmpc_Sinv + (size_t)lost[i] * KMPC_P, e, KMPC_P);
+        for (i = 0; i < nl; ++i) /* Cholesky of T_ll, then v = T_ll^-1 g */
+            for (j = 0; j <= i; ++j) {
+                kmpc_real t = kmpc_Sinv[lost[i] * KMPC_P + lost[j]];
+                for (k = 0; k < j; ++k) t -= L[i * KMPC_P + k] * L[j * KMPC_P + k];
+                if (i == j) {
+                    if (!(t > 0)) return -1;
+                    L[i * KMPC_P + i] = KMPC_SQRT(t);
+                } else {
+                    L[i * KMPC_P + j] = t / L[j * KMPC_P + j];
+                }
             }
+        for (i = 0; i < nl; ++i) {
+            kmpc_real t = g[i];
+            for (k = 0; k < i; ++k) t -= L[i * KMPC_P + k] * g[k];
+            g[i] = t / L[i * KMPC_P + i];
         }
-    for (i = 0; i < ns; ++i) {
-        kmpc_real t = c->e[i];
-        for (k = 0; k < i; ++k) t -= c->Ls[i * KMPC_P + k] * c->w[k];
-        c->w[i] = t / c->Ls[i * KMPC_P + i];
+        for (i = nl - 1; i >= 0; --i) {
+            kmpc_real t = g[i];
+            for (k = i + 1; k < nl; ++k) t -= L[k * KMPC_P + i] * g[k];
+            g[i] = t / L[i * KMPC_P + i];
+        }
+        for (i = 0; i < nl; ++i) e[lost[i]] = -g[i];
     }
-    for (i = ns - 1; i >= 0; --i) {
-        kmpc_real t = c->w[i];
-        for (k = i + 1; k < ns; ++k) t -= c->Ls[k * KMPC_P + i] * c->w[k];
-        c->w[i] = t / c->Ls[i * KMPC_P + i];
-    }
-    for (j = 0; j < ns; ++j) {
-        const kmpc_real *col = kmpc_PHt + (size_t)c->seen[j] * KMPC_NA;
-        kmpc_real wj = c->w[j];
-        for (i = 0; i < KMPC_NA; ++i) c->x[i] += wj * col[i];
-    }
+    gemv_cols(kmpc_K, KMPC_NA, KMPC_P, e, c->x);
     return 0;
 }
 
@@ -130,9 +164,9 @@ static kmpc_real filled(const kmpc_real *yh, int rows, int t, int j, const kmpc_
 {
     int r;
     for (r = t; r >= 0; --r)
-        if (finite(yh[(size_t)r * KMPC_P + j])) return yh[(size_t)r * KMPC_P + j];
+        if (kmpc_finite(yh[(size_t)r * KMPC_P + j])) return yh[(size_t)r * KMPC_P + j];
     for (r = t + 1; r < rows; ++r)
-        if (finite(yh[(size_t)r * KMPC_P + j])) return yh[(size_t)r * KMPC_P + j];
+        if (kmpc_finite(yh[(size_t)r * KMPC_P + j])) return yh[(size_t)r * KMPC_P + j];
     return fallback[j];
 }
 
@@ -150,7 +184,7 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
     const kmpc_real *u_last;
     if (n_rows < 1 || !y_history || n_u_rows < 0 || (n_u_rows > 0 && !u_history)) return KMPC_ERR_ARGUMENT;
     for (i = 0; i < n_u_rows * KMPC_M; ++i)
-        if (!finite(u_history[i])) return KMPC_ERR_ARGUMENT;
+        if (!kmpc_finite(u_history[i])) return KMPC_ERR_ARGUMENT;
     held_lower(lower);
     if (n_u_rows == 0) { /* a start from rest: the lower bound held throughout */
         u_history = lower;
@@ -159,7 +193,7 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
     u_last = u_history + (size_t)(n_u_rows - 1) * KMPC_M;
     if (!u_held) u_held = u_last;
     for (j = 0; j < KMPC_M; ++j)
-        if (!finite(u_held[j]) || u_held[j] < kmpc_lower[j] || u_held[j] > kmpc_upper[j]) return KMPC_ERR_ARGUMENT;
+        if (!kmpc_finite(u_held[j]) || u_held[j] < kmpc_lower[j] || u_held[j] > kmpc_upper[j]) return KMPC_ERR_ARGUMENT;
     /* channels never seen: the rest output where known, else the model's steady state for the last input */
     model_input(u_last, um);
     for (j = 0; j < KMPC_P; ++j) {
@@ -190,12 +224,10 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
     for (i = KMPC_N; i < KMPC_NA; ++i) c->x[i] = 0;
 #if KMPC_DIST == 1
     /* the output disturbance starts at the reconstruction error y_t - C z0 of the current sample */
-    for (j = 0; j < KMPC_P; ++j) {
-        kmpc_real t = c->base[j];
-        for (k = kmpc_H_ptr[j]; k < kmpc_H_ptr[j + 1]; ++k)
-            if (kmpc_H_idx[k] < KMPC_N) t -= kmpc_H_val[k] * c->x[kmpc_H_idx[k]];
-        c->x[KMPC_N + j] = t;
-    }
+    for (j = 0; j < KMPC_P; ++j) c->x[KMPC_N + j] = c->base[j];
+    for (k = 0; k < KMPC_NHCOLS; ++k)
+        if (kmpc_H_cols[k] < KMPC_N)
+            for (j = 0; j < KMPC_P; ++j) c->x[KMPC_N + j] -= kmpc_H_dense[(size_t)k * KMPC_P + j] * c->x[kmpc_H_cols[k]];
 #endif
     memcpy(c->u_prev, u_held, sizeof(c->u_prev));
     c->has_u_prev = 1;
@@ -220,12 +252,8 @@ static int mpc_solve(kmpc_t *c, const kmpc_real *z, const kmpc_real *y_t, kmpc_r
     memcpy(c->theta, z, sizeof(kmpc_real) * KMPC_N);
     memcpy(c->theta + KMPC_N, y_t, sizeof(kmpc_real) * KMPC_P);
     for (j = 0; j < KMPC_M; ++j) c->theta[KMPC_N + KMPC_P + j] = c->has_u_prev ? c->u_prev[j] : 0;
-    for (i = 0; i < KMPC_NV; ++i) {
-        const kmpc_real *row = W + (size_t)i * nth;
-        kmpc_real t = kmpc_qp_w0[q][i];
-        for (j = 0; j < nth; ++j) t += row[j] * c->theta[j];
-        c->xunc[i] = t;
-    }
+    memcpy(c->xunc, kmpc_qp_w0[q], sizeof(kmpc_real) * KMPC_NV);
+    gemv_cols(W, KMPC_NV, nth, c->theta, c->xunc);
     for (i = 0; i < KMPC_HOR; ++i)
         for (j = 0; j < KMPC_M; ++j) {
             c->lb[i * KMPC_M + j] = kmpc_lower[j];
@@ -285,7 +313,7 @@ int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *
     kmpc_real um[KMPC_MB], yt[KMPC_P];
     if (!c->started) return c->status.code = KMPC_ERR_NOT_RESET;
     for (j = 0; j < KMPC_P; ++j)
-        if (!finite(y_ref[j])) {
+        if (!kmpc_finite(y_ref[j])) {
             if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
             return c->status.code = KMPC_ERR_ARGUMENT;
         }
@@ -296,7 +324,7 @@ int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *
     }
     if (filter_correct(c, y) < 0) return c->status.code = KMPC_ERR_NUMERICAL;
     for (j = 0; j < KMPC_NA; ++j)
-        if (!finite(c->x[j])) {
+        if (!kmpc_finite(c->x[j])) {
             if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
             return c->status.code = KMPC_ERR_NUMERICAL;
         }

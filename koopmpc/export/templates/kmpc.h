@@ -3,9 +3,10 @@
  *
  * Each control step runs, without allocation or file I/O:
  *   1. the steady-state lifted Kalman filter: predict with the command applied since the last
- *      step, correct with the new measurement y (NaN entries = lost markers; the gain for the
- *      pattern of seen markers is computed exactly from the stored P C' and C P C' + R by a small
- *      Cholesky factorisation), including the constant output/input disturbance estimate;
+ *      step, correct with the new measurement y (NaN entries = lost markers: the exact gain
+ *      (P H')[:, s] ((H P H' + R)[s, s])^-1 of the pattern s of seen markers, applied through the
+ *      stored full gain and (H P H' + R)^-1 with a Cholesky factorisation of the lost entries'
+ *      block), including the constant output disturbance estimate;
  *   2. the condensed MPC quadratic program (box bounds on every move, optional rate limits)
  *      solved exactly by a dual active-set method (kqp.h), warm-started from the last active set;
  *   3. the exact projection of the first move onto its bounds and rate limits, and, if the
@@ -48,6 +49,7 @@ typedef struct {
 typedef struct {
     kmpc_real x[KMPC_NA];        /* filter state [z; d] */
     kmpc_real xn[KMPC_NA];
+    kmpc_real dense[KMPC_NDENSE > 0 ? KMPC_NDENSE : 1];
     kmpc_real u_prev[KMPC_M];    /* command applied last */
     int has_u_prev, started, has_x_prev, has_plan, plan_age;
     kmpc_real plan[KMPC_NV];
