@@ -133,7 +133,7 @@ class HDMDAccumulator:
         obs = self.observables
         d, du = obs.n_delays, obs.input_delays
         p, m = self.n_outputs, self.n_inputs
-        q, L = p + m, obs.offset
+        L = obs.offset
         T = y.shape[0]
         if T < L + 2:
             return
