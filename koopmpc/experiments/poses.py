@@ -60,7 +60,10 @@ __all__ = [
     "choose_poses",
     "count_bound_violations",
     "make_lqr",
+    "model_label",
+    "model_size",
     "pose_error_mm",
+    "reduced_model_keys",
     "rest_history",
     "run_lqr_pose",
     "run_pose_study",
@@ -826,18 +829,43 @@ def _run_task(task: _Task) -> list[tuple[str, PoseRun]] | str:
     return out
 
 
+def model_label(key: str) -> str:
+    """Readable name of a model key: ``"full"``, ``"35"`` (the paper's 35 modes) -> ``"35 modes"``,
+    ``"balanced16"`` (``f"{method}{n}"``, docs/reproduction.md) -> ``"balanced 16"``."""
+    if key == "full" or not key:
+        return key
+    if key.isdigit():
+        return f"{key} modes"
+    head = key.rstrip("0123456789")
+    return f"{head} {key[len(head):]}" if head != key else key
+
+
+def model_size(key: str) -> int | None:
+    """The state count in a reduced model's key (``"35"``, ``"balanced16"``), None for ``"full"``."""
+    digits = key[len(key.rstrip("0123456789")):]
+    return int(digits) if digits else None
+
+
+def reduced_model_keys(models: Mapping[str, Any], mode_counts: Sequence[int]) -> list[str]:
+    """``"full"``, the paper's reductions ``str(n)`` then every other reduced model of ``models``, by method."""
+    paper = [str(n) for n in mode_counts if str(n) in models]
+    other = sorted((k for k in models if k != "full" and k not in paper and model_size(k) is not None),
+                   key=lambda k: (k.rstrip("0123456789"), -(model_size(k) or 0)))
+    return (["full"] if "full" in models else []) + paper + other
+
+
 def _model_name(key: str, n_lift: int) -> str:
-    return f"full (n={n_lift})" if key == "full" else f"{key} modes (n={n_lift})"
+    return f"{model_label(key)} (n={n_lift})"
 
 
 def _pick_key(keys: Sequence[str], wanted: str) -> str:
-    """``wanted`` if present, else the reduced model nearest to it in size, else ``"full"``."""
+    """``wanted`` if present, else the paper's reduced model nearest to it in size, else ``"full"``."""
     if wanted in keys:
         return wanted
-    reduced = [k for k in keys if k != "full"]
+    reduced = [k for k in keys if k != "full" and k.isdigit()] or [k for k in keys if model_size(k) is not None]
     if not reduced:
         return "full"
-    return min(reduced, key=lambda k: abs(int(k) - int(wanted)))
+    return min(reduced, key=lambda k: abs((model_size(k) or 0) - (model_size(wanted) or 0)))
 
 
 def _rest_markers(plant: Any) -> np.ndarray:
@@ -885,9 +913,12 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
     )
     poses = choose_poses(ctx.data["verify"], seed=int(c.seed), rest_y=_rest_markers(arm_factory()))
 
-    keys = ["full"] + [str(n) for n in c.mode_counts if str(n) in ctx.models]
+    keys = reduced_model_keys(ctx.models, c.mode_counts)
     if c.quick_mode and len(keys) > 2:
-        keys = ["full", keys[1 + (len(keys) - 1) // 2]]
+        # the full model, the paper's middle reduction and the other methods' model of that size
+        paper = [k for k in keys[1:] if k.isdigit()]
+        middle = paper[(len(paper) - 1) // 2] if paper else keys[1]
+        keys = ["full", middle] + [k for k in keys[1:] if not k.isdigit() and model_size(k) == model_size(middle)]
     R0 = DEFAULT_R_PER_DUTY2
     tasks = []
     for k in keys:
@@ -1171,30 +1202,34 @@ def _findings(main: Mapping[str, Mapping[str, PoseRun]]) -> str:
         better = [k for k, v in reduced.items() if v <= full]
         worse = [k for k, v in reduced.items() if v > full]
         text = (f"**{name.capitalize()} pose:** full model {full:.1f} mm; "
-                + ", ".join(f"{k} modes {v:.1f} mm" for k, v in reduced.items()) + ". ")
+                + ", ".join(f"{model_label(k)} {v:.1f} mm" for k, v in reduced.items()) + ". ")
         if better and not worse:
             text += "Every reduced model is at or below the full model's error, as in the paper."
         elif better:
-            text += (f"At or below the full model's error: {' and '.join(better)} modes; above it: "
-                     f"{' and '.join(worse)} modes (paper: the reduced models at or below the full model).")
+            text += (f"At or below the full model's error: {', '.join(map(model_label, better))}; above it: "
+                     f"{', '.join(map(model_label, worse))} (paper: the reduced models at or below the full model).")
         else:
             text += "No reduced model reaches the full model's error here, unlike the paper."
         out.append(text)
     static = main.get("static", {})
     if static:
         best_key = min(static, key=lambda k: static[k].steady_state_ratio)
-        which = "the full model" if best_key == "full" else f"{best_key} modes"
+        which = "the full model" if best_key == "full" else model_label(best_key)
         text = (f"**Static pose (the paper's first):** best run {100 * static[best_key].steady_state_ratio:.0f}% "
                 f"of the start error ({which}); paper: about 25%.")
         out.append(text)
-    misses = {k: r.info.get("target_output_error_mm") for k, r in static.items() if k != "full"}
+    misses = {k: r.info.get("target_output_error_mm") for k, r in static.items() if k.isdigit()}
     if misses and all(v is not None for v in misses.values()):
         out.append(
             "For the reduced models the model's own predicted error can exceed the arm's: their output map "
             "C V_N leaves out the dropped modes' share of the pose, so their output at the target z_ref already "
-            "misses the static pose by " + ", ".join(f"{v:.1f} mm ({k} modes)" for k, v in misses.items())
+            "misses the static pose by " + ", ".join(f"{v:.1f} mm ({model_label(k)})" for k, v in misses.items())
             + ", while their coordinates, the kept eigenfunctions, still steer the arm."
         )
+    other = {k: r.info.get("target_output_error_mm") for k, r in static.items() if k != "full" and not k.isdigit()}
+    if other and all(v is not None for v in other.values()):
+        out.append("The other reduction's output at the same target misses the static pose by "
+                   + ", ".join(f"{v:.2f} mm ({model_label(k)})" for k, v in other.items()) + ".")
     out.append(
         "Differences to the paper come from the plant (a simulated arm with valve play, supply fluctuation and "
         "creep instead of the paper's physical arm), the pose choice (by the criteria above, not by hand), the law "

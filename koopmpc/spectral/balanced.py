@@ -140,39 +140,86 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
     return T, P, info
 
 
-def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarray, data: Any,
-                    P: np.ndarray) -> np.ndarray:
-    """The linear map ``L (r, n)`` from lifted states to reduced states that best explains the outputs.
+#: Weight of the dynamic-consistency term of :func:`regression_lift` (balanced coordinates). On the
+#: simulated arm (16 states) 0.01 / 1 / 10 gave one-step errors 0.30 / 0.42 / 0.62 mm but process-noise
+#: traces 95 / 8.8 / 4.9 (the projector: 1.36 mm, 47): 10 keeps the filter's model consistent.
+LIFT_CONSISTENCY = 10.0
 
-    Minimises, over the snapshot pairs of ``data``, the reduced model's error in the current
-    and the next output from ``x_t = L z_t``,
-    ``sum_t ||y_t - C_r L z_t||^2 + ||y_{t+1} - C_r (A_r L z_t + B_r u_t)||^2``: a least-squares
-    state estimate from the measured history (the oblique projector ``P`` of a balanced
-    truncation amplifies whatever the data hold in weakly controllable directions). Rows of
-    ``P`` that read the constant feature of an affine lifting alone are kept, so the constant
-    stays exact. With ``M = [C_r; C_r A_r]`` the normal equations are
-    ``(M^T M) L (Z^T Z) = C_r^T Y^T Z + (C_r A_r)^T (Y_+ - U B_r^T C_r^T)^T Z``.
+
+def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarray, data: Any, P: np.ndarray, *,
+                    consistency: float = LIFT_CONSISTENCY, tol: float = 1e-10, max_iter: int = 3000) -> np.ndarray:
+    """The linear map ``L (r, n)`` from lifted states to reduced states fitted to the data.
+
+    Minimises over the snapshot pairs ``(z_t, u_t, z_{t+1})`` of ``data``
+
+    ``sum_t ||y_t - C_r L z_t||^2 + ||y_{t+1} - C_r (A_r L z_t + B_r u_t)||^2
+    + mu ||L z_{t+1} - A_r L z_t - B_r u_t||^2``:
+
+    the reduced model's error in the current and the next output from ``x_t = L z_t``, and
+    ``mu`` (``consistency``) times the lifted states' disagreement with the reduced dynamics, a
+    least-squares state estimate from the measured history. The oblique projector ``P`` of a
+    balanced truncation reads the data's weakly controllable directions with large gains and
+    loses the dropped states' share of the outputs; a fit of the outputs alone (``mu = 0``) is
+    not consistent with the dynamics, so the residuals a Kalman filter takes as process noise
+    grow. The normal equations
+    ``K L G + mu (L G_+ - A_r L X - A_r^T L X^T + A_r^T A_r L G) = R`` (``K = C_r^T C_r +
+    (C_r A_r)^T C_r A_r``, ``G = sum z z^T``, ``G_+ = sum z_+ z_+^T``, ``X = sum z z_+^T``) are
+    solved by preconditioned conjugate gradients from ``P``. Rows of ``P`` that read the
+    constant feature of an affine lifting alone are kept, so the constant stays exact.
 
     Returns
     -------
     ndarray, shape (r, n)
     """
+    import scipy.sparse.linalg as spla
+
     from koopmpc.observables import constant_feature
 
     obs = model.observables
-    n = model.n_lift
-    G, Hy, Hn = np.zeros((n, n)), np.zeros((n, C_r.shape[0])), np.zeros((n, C_r.shape[0]))
-    CB = C_r @ B_r
+    n, r = model.n_lift, A_r.shape[0]
+    mu = float(consistency)
+    if not np.isfinite(mu) or mu < 0:
+        raise KoopmpcError(f"consistency must be a finite number >= 0, got {consistency}")
+    G, Gn, X = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
+    ZY, ZYn = np.zeros((n, C_r.shape[0])), np.zeros((n, C_r.shape[0]))
+    ZU, ZnU = np.zeros((n, B_r.shape[1])), np.zeros((n, B_r.shape[1]))
     for ch in obs.snapshot_chunks(data):
         G += ch.Z.T @ ch.Z
-        Hy += ch.Z.T @ ch.Y
-        Hn += ch.Z.T @ (ch.Y_next - ch.U @ CB.T)
-    M1, M2 = C_r, C_r @ A_r
-    lhs = M1.T @ M1 + M2.T @ M2
-    rhs = M1.T @ Hy.T + M2.T @ Hn.T  # (r, n)
+        Gn += ch.Z_next.T @ ch.Z_next
+        X += ch.Z.T @ ch.Z_next
+        ZY += ch.Z.T @ ch.Y
+        ZYn += ch.Z.T @ ch.Y_next
+        ZU += ch.Z.T @ ch.U
+        ZnU += ch.Z_next.T @ ch.U
+    CA, CB = C_r @ A_r, C_r @ B_r
+    K = C_r.T @ C_r + CA.T @ CA
+    AtA = A_r.T @ A_r
+    rhs = C_r.T @ ZY.T + CA.T @ (ZYn - ZU @ CB.T).T + mu * (B_r @ ZnU.T - A_r.T @ B_r @ ZU.T)
+
+    def apply(v: np.ndarray) -> np.ndarray:
+        L = v.reshape(r, n)
+        return (K @ L @ G + mu * (L @ Gn - A_r @ L @ X - A_r.T @ L @ X.T + AtA @ L @ G)).ravel()
+
+    # preconditioner: the operator without the cross terms, (K + mu (I + A^T A)) L G = R
     d = np.sqrt(np.maximum(np.diag(G), np.finfo(float).tiny))
-    Gs = G / d[:, None] / d[None, :] + 1e-10 * np.eye(n)  # Jacobi-scaled, a whisker of ridge
-    L = scipy.linalg.solve(Gs, (scipy.linalg.lstsq(lhs, rhs)[0] / d[None, :]).T, assume_a="pos").T / d[None, :]
+    factor = scipy.linalg.cho_factor(G / d[:, None] / d[None, :] + 1e-10 * np.eye(n))
+    Kp = K + mu * (np.eye(r) + AtA)
+
+    def precondition(v: np.ndarray) -> np.ndarray:
+        Y = np.linalg.solve(Kp, v.reshape(r, n))
+        return (scipy.linalg.cho_solve(factor, (Y / d[None, :]).T).T / d[None, :]).ravel()
+
+    op = spla.LinearOperator((r * n, r * n), matvec=apply, dtype=float)
+    pre = spla.LinearOperator((r * n, r * n), matvec=precondition, dtype=float)
+    sol, status = spla.cg(op, rhs.ravel(), x0=np.asarray(P, dtype=float).ravel(), M=pre, rtol=tol, maxiter=max_iter)
+    if status != 0:
+        import warnings
+
+        from koopmpc.errors import NumericalWarning
+
+        warnings.warn(f"the least-squares lift did not converge in {max_iter} conjugate-gradient iterations "
+                      f"(status {status}); its last iterate is used", NumericalWarning, stacklevel=3)
+    L = sol.reshape(r, n)
     c = constant_feature(obs, model.n_outputs, model.n_inputs)
     if c is not None:
         e_c = np.zeros(n)

@@ -74,6 +74,7 @@ def reduce(
     basis: Basis = "auto",
     spectrum: Spectrum | None = None,
     steady_state: bool = False,
+    lift: Literal["auto", "projection", "regression"] = "auto",
 ) -> KoopmanModel:
     """Reduce a Koopman model to ``n_modes`` states: its most important modes (paper) or its data's POD.
 
@@ -119,6 +120,11 @@ def reduce(
     steady_state : bool
         ``method="pod"`` only: keep the full model's steady states (needs ``I - A`` invertible
         without the constant feature; warns and ignores otherwise).
+    lift : {"auto", "projection", "regression"}
+        ``method="balanced"`` only: how measured histories map to the reduced states.
+        ``"projection"``: the truncation's projector ``z_r = P z``; ``"regression"``: the
+        least-squares state estimate of :func:`koopmpc.spectral.balanced.regression_lift`
+        (needs ``data``); ``"auto"``: regression when ``data`` is a Dataset.
 
     Returns
     -------
@@ -167,8 +173,10 @@ def reduce(
         raise KoopmpcError(f"n_modes must be at most the lifted dimension n = {n}, got {n_modes}")
     if method not in METHODS:
         raise KoopmpcError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
+    if lift not in ("auto", "projection", "regression"):
+        raise KoopmpcError(f"lift must be 'auto', 'projection' or 'regression', got {lift!r}")
     if method in ("pod", "balanced"):
-        return _reduce_projection(model, n_modes, data, method, steady_state=bool(steady_state))
+        return _reduce_projection(model, n_modes, data, method, steady_state=bool(steady_state), lift=lift)
     if steady_state:
         raise KoopmpcError("steady_state=True applies to method='pod' only")
     if by not in ("power", "magnitude", "frequency"):
@@ -248,6 +256,35 @@ def reduce(
     return reduced
 
 
+def reduced_modes(model: KoopmanModel) -> tuple[np.ndarray, np.ndarray]:
+    """A model's Koopman eigenvalues and its modes mapped to the outputs (marker space).
+
+    For a full delay model ``C v_i`` is the current-output block of the mode; for a reduced model
+    ``C_r v_i`` with ``v_i`` an eigenvector of ``A_r``: either way the shape the outputs take
+    when that mode alone is excited, so that full and reduced models can be read side by side.
+
+    Parameters
+    ----------
+    model : KoopmanModel
+
+    Returns
+    -------
+    eigenvalues : ndarray of complex, shape (r,)
+        By decreasing magnitude (conjugate pairs adjacent).
+    output_modes : ndarray of complex, shape (p, r)
+        ``C V`` with ``V`` the unit-norm eigenvectors of ``A``, scaled to unit 2-norm of ``C V``
+        per column where nonzero (the output shape; its size is what the data give it).
+    """
+    if not isinstance(model, KoopmanModel):
+        raise KoopmpcError(f"model must be a KoopmanModel, got {type(model).__name__}")
+    lam, V = np.linalg.eig(np.asarray(model.A))
+    order = np.lexsort((-lam.imag, -np.abs(lam)))
+    lam, V = lam[order], V[:, order]
+    Y = np.asarray(model.C) @ V
+    norms = np.linalg.norm(Y, axis=0)
+    return lam, Y / np.where(norms > 0, norms, 1.0)
+
+
 # ---------------------------------------------------------------------- shared
 def _projected_model(model: KoopmanModel, A_r: np.ndarray, P: np.ndarray, T: np.ndarray) -> KoopmanModel:
     """``KoopmanModel(A_r, P B, C T)`` whose observables apply ``P`` to the full lifting."""
@@ -263,7 +300,8 @@ def _eigen_pairs(A: np.ndarray) -> list[list[float]]:
     return [[float(z.real), float(z.imag)] for z in lam]
 
 
-def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, steady_state: bool) -> KoopmanModel:
+def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, steady_state: bool,
+                       lift: str = "auto") -> KoopmanModel:
     """``method="pod"`` and ``method="balanced"`` of :func:`reduce`: ``A_r = P A T`` for a basis ``T``."""
     from koopmpc.spectral.balanced import balanced_reduction
     from koopmpc.spectral.pod import pod_reduction
@@ -279,7 +317,9 @@ def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, s
     A_r = P @ model.A @ T
     reduced = _projected_model(model, A_r, P, T)
     info["lift"] = "projection"
-    if method == "balanced" and isinstance(data, Dataset) and model.observables is not None:
+    if lift == "regression" and (method != "balanced" or not isinstance(data, Dataset) or model.observables is None):
+        raise KoopmpcError("lift='regression' needs method='balanced', a model with observables and a training Dataset")
+    if method == "balanced" and lift != "projection" and isinstance(data, Dataset) and model.observables is not None:
         from koopmpc.spectral.balanced import regression_lift
 
         L = regression_lift(model, A_r, reduced.B, reduced.C, data, P)
