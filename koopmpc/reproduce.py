@@ -315,13 +315,18 @@ def _step_spectrum(ctx: _Context) -> None:
     ctx.summary["spectrum"] = {"n_unstable": n_unstable, "max_abs_eigenvalue": float(np.abs(spec.eigenvalues).max())}
     lines = ["| model | paper's e_RMS | ratio of sums | RMSE (mm) |", "|---|---|---|---|"]
     lines += [f"| {k} | {_fmt(v['rms'])} | {_fmt(v['aggregate'])} | {_fmt(v['rmse'])} |" for k, v in errors.items()]
+    from koopmpc.experiments.reduction_study import run_reduction_spectrum
+
+    others = run_reduction_spectrum(ctx, spec)  # adds the best method's models to ctx.models
+    ctx.summary["reduction"] = others["summary"]
     ctx.report.append(
         "## 4. Koopman spectrum and mode selection (Fig. eig)\n\n"
         "**Paper:** eigenvalues with bubble size by mode power; the 35 most powerful modes (green) are kept "
         "and the model is projected onto them.\n\n"
         f"**Here:** {model.n_lift} eigenvalues of the 10-delay model, {n_unstable} outside the unit circle; "
         f"the {c.n_modes_kept} most powerful highlighted. One-step errors of the reduced models on the "
-        "verification half:\n\n" + "\n".join(lines) + f"\n\n![eig]({ctx.figure('eig', path)})\n"
+        "verification half:\n\n" + "\n".join(lines) + f"\n\n![eig]({ctx.figure('eig', path)})\n\n"
+        + others["report"]
     )
 
 
@@ -345,6 +350,14 @@ def _step_closed_loop(ctx: _Context) -> None:
     ctx.report.append(result["report"])
 
 
+def _step_reduction_tradeoff(ctx: _Context) -> None:
+    from koopmpc.experiments.reduction_study import run_tradeoff
+
+    result = run_tradeoff(ctx)
+    ctx.summary["reduction_tradeoff"] = result["summary"]
+    ctx.report.append(result["report"])
+
+
 STEPS = (
     ("data", _step_data),
     ("plant figure", _step_plant_figure),
@@ -354,6 +367,7 @@ STEPS = (
     ("spectrum", _step_spectrum),
     ("open-loop LQR poses", _step_poses),
     ("closed-loop MPC", _step_closed_loop),
+    ("reduction trade-off", _step_reduction_tradeoff),
 )
 
 
