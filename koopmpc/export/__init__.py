@@ -45,11 +45,8 @@ def export_c(controller: Any, out_dir: str | Path) -> Path:
     """
     from koopmpc.export.generate import write_library
 
-    model = controller.model
-    desc = (f"n = {model.A.shape[0]}, p = {model.C.shape[0]}, horizon {controller.mpc.horizon}, "
-            f"{controller.input_map.n_variables} commands")
-    out = write_library(controller, out_dir, description=desc)
-    im = controller.input_map
+    out, desc = write_library(controller, out_dir)
+    model, im = controller.model, controller.input_map
     meta = {
         "format": "koopmpc.export", "version": 1, "description": desc,
         "dt": float(getattr(controller, "dt", getattr(model, "dt", 1.0))),

@@ -70,7 +70,8 @@ def build_shared(sources: list[Path], out: Path, *, defines: tuple[str, ...] = (
 def cached_solver_library(float_build: bool = False) -> Path:
     """The QP solver alone (``kqp.c``) as a shared library, built once per source version in a cache folder."""
     src = TEMPLATES / "kqp.c"
-    digest = hashlib.sha256(src.read_bytes() + (TEMPLATES / "kqp.h").read_bytes()).hexdigest()[:16]
+    digest = hashlib.sha256(src.read_bytes() + (TEMPLATES / "kqp.h").read_bytes()
+                            + " ".join(DEFAULT_CFLAGS).encode()).hexdigest()[:16]
     cache = Path(os.environ.get("KOOPMPC_CACHE", Path(tempfile.gettempdir()) / f"koopmpc-{os.getuid()}"))
     out = cache / f"kqp-{digest}{'-float' if float_build else ''}.so"
     if not out.exists():

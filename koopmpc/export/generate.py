@@ -182,12 +182,14 @@ def _c_array(ctype: str, name: str, arr: np.ndarray) -> str:
     return f"const {ctype} kmpc_{name}[{flat.size}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
 
 
-def write_library(controller: Any, out_dir: str | Path, *, description: str = "") -> Path:
-    """Write the C library of ``controller`` to ``out_dir`` (created); returns the folder.
+def write_library(controller: Any, out_dir: str | Path) -> tuple[Path, str]:
+    """Write the C library of ``controller`` to ``out_dir`` (created); returns the folder and a description.
 
     See :func:`koopmpc.export.export_c`.
     """
     data = controller_data(controller)
+    s = data["sizes"]
+    description = f"n = {s['N']}, p = {s['P']}, horizon {s['HOR']}, {s['M']} commands"
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     sizes, arrays = data["sizes"], data["arrays"]
@@ -227,4 +229,4 @@ def write_library(controller: Any, out_dir: str | Path, *, description: str = ""
     (out / "kmpc_data.c").write_text("\n".join(body))
     for name in SOURCES:
         shutil.copyfile(TEMPLATES / name, out / name)
-    return out
+    return out, description

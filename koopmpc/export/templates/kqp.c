@@ -121,6 +121,19 @@ static void directions(kqp_t *s)
     }
 }
 
+/* Givens rotation [c s; -s c] taking (a, b) to (h, 0), with scaling against under/overflow; 0: b negligible */
+static int givens(kqp_real a, kqp_real b, kqp_real *h, kqp_real *cs, kqp_real *sn)
+{
+    kqp_real fa = KQP_FABS(a), fb = KQP_FABS(b), m = fa > fb ? fa : fb, ra, rb;
+    if (fb == 0 || fb <= KQP_EPS * 1e-3 * fa) return 0;
+    ra = a / m;
+    rb = b / m;
+    *h = m * KQP_SQRT(ra * ra + rb * rb);
+    *cs = a / *h;
+    *sn = b / *h;
+    return 1;
+}
+
 static void rotate_cols(kqp_real *a, kqp_real *b, int n, kqp_real c, kqp_real sn)
 {
     int i;
@@ -137,11 +150,11 @@ static int add_constraint(kqp_t *s, int c, int side, kqp_real mult)
     int nv = s->nv, k = s->nact, j;
     kqp_real *d = s->d, *J = s->J, *R = s->R;
     for (j = nv - 1; j > k; --j) {
-        kqp_real a = d[j - 1], b = d[j], h, cs, sn;
-        if (b == 0) continue;
-        h = KQP_SQRT(a * a + b * b);
-        cs = a / h;
-        sn = b / h;
+        kqp_real h, cs, sn;
+        if (!givens(d[j - 1], d[j], &h, &cs, &sn)) {
+            d[j] = 0;
+            continue;
+        }
         d[j - 1] = h;
         d[j] = 0;
         rotate_cols(J + (size_t)(j - 1) * nv, J + (size_t)j * nv, nv, cs, sn);
@@ -168,11 +181,11 @@ static void drop_constraint(kqp_t *s, int l)
         s->pos[s->act[j] >> 1] = j;
     }
     for (j = l; j < k - 1; ++j) {
-        kqp_real a = R[j + (size_t)j * nv], b = R[j + 1 + (size_t)j * nv], h, cs, sn;
-        if (b == 0) continue;
-        h = KQP_SQRT(a * a + b * b);
-        cs = a / h;
-        sn = b / h;
+        kqp_real h, cs, sn;
+        if (!givens(R[j + (size_t)j * nv], R[j + 1 + (size_t)j * nv], &h, &cs, &sn)) {
+            R[j + 1 + (size_t)j * nv] = 0;
+            continue;
+        }
         R[j + (size_t)j * nv] = h;
         R[j + 1 + (size_t)j * nv] = 0;
         for (jj = j + 1; jj < k - 1; ++jj) {

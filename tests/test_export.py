@@ -1,0 +1,284 @@
+"""The exported C controller against the Python one and against exact QP solutions.
+
+Every library here is compiled with the system C compiler (once per module). The reference
+arithmetic is the Python :class:`~koopmpc.control.KoopmanController` with DAQP (its default) and
+with the same solver as the C library (``solver="kqp"``); the QP solver itself is checked
+against DAQP and against the KKT conditions of random box- and rate-constrained QPs.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from koopmpc import Delays, KoopmanModel
+from koopmpc.control import InputMap, KoopmanController
+from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.export import CompilerNotFoundError, export_c, find_compiler, load_c
+
+TOL = 1e-6
+
+
+# ---------------------------------------------------------------------- a known linear system
+def _linear_system():
+    """``x+ = A0 x + B0 u``, ``y = x``: its Delays(1) model is exact (the delay block a pure shift)."""
+    rng = np.random.default_rng(3)
+    p, m = 3, 2
+    A0 = np.array([[0.9, 0.1, 0.0], [0.0, 0.8, 0.05], [0.02, 0.0, 0.95]])
+    B0 = 0.2 * rng.standard_normal((p, m))
+    n = 2 * p
+    A = np.zeros((n, n))
+    A[:p, :p] = A0
+    A[p:, :p] = np.eye(p)
+    B = np.zeros((n, m))
+    B[:p] = B0
+    C = np.hstack([np.eye(p), np.zeros((p, p))])
+    return A0, B0, KoopmanModel(A, B, C, dt=0.1, observables=Delays(1))
+
+
+def _linear_controller(model, **kwargs):
+    options = {"input_map": InputMap.box([-1.0, -0.5], [1.0, 0.8]), "horizon": 8, "process_noise": 1e-4,
+               "R": 1e-2, "S": 1e-2, "marker_noise_mm": 0.05, "du_max": [0.3, np.inf]}  # fmt: skip
+    options.update(kwargs)
+    return KoopmanController(model, **options)
+
+
+def _linear_run(A0, B0, controllers, steps=200, seed=0, hook=None):
+    """Drive the true system with the first controller; every controller sees the same measurements."""
+    rng = np.random.default_rng(seed)
+    p = A0.shape[0]
+    x = np.zeros(p)
+    for c in controllers:
+        c.reset(x[None, :], u_held=[0.0, 0.0])
+    out = [[] for _ in controllers]
+    for k in range(steps):
+        if hook is not None:
+            hook(k)
+        y = x + 0.05 * rng.standard_normal(p)
+        y[rng.random(p) < 0.2] = np.nan  # lost readings
+        ref = np.array([1.5, -0.5, 0.3]) if (k // 50) % 2 == 0 else np.array([-2.0, 1.0, 0.0])
+        for i, c in enumerate(controllers):
+            out[i].append((c.step(y, ref), c.status))
+        x = A0 @ x + B0 @ out[0][-1][0] + 0.01 * rng.standard_normal(p)
+    return [(np.array([u for u, _ in o]), [s for _, s in o]) for o in out]
+
+
+@pytest.fixture(scope="module")
+def linear(tmp_path_factory):
+    A0, B0, model = _linear_system()
+    ctrl = _linear_controller(model)
+    out = export_c(ctrl, tmp_path_factory.mktemp("linear"))
+    return A0, B0, model, out, load_c(out)
+
+
+def test_linear_system_commands_equal_the_python_controllers(linear):
+    A0, B0, model, _, lib = linear
+    py_daqp = _linear_controller(model)
+    py_kqp = _linear_controller(model, solver="kqp")
+    (u_daqp, st_daqp), (u_kqp, _), (u_c, st_c) = _linear_run(A0, B0, [py_daqp, py_kqp, lib])
+    assert np.abs(u_c - u_kqp).max() < TOL
+    assert np.abs(u_c - u_daqp).max() < TOL
+    assert all(s.success for s in st_c) and all(s.success for s in st_daqp)
+    # the bounds and the rate limit bind in this run, and hold exactly
+    lo, hi = np.array([-1.0, -0.5]), np.array([1.0, 0.8])
+    assert np.all(u_c >= lo) and np.all(u_c <= hi)
+    assert np.isclose(u_c, lo).any() or np.isclose(u_c, hi).any()
+    du = np.abs(np.diff(np.vstack([[0.0, 0.0], u_c]), axis=0))[:, 0]
+    assert du.max() <= 0.3 + 1e-12 and du.max() > 0.3 - 1e-9
+    assert max(s.iterations for s in st_c) > 0
+
+
+def test_state_estimate_and_disturbance_equal_the_filters(linear):
+    A0, B0, model, _, lib = linear
+    py = _linear_controller(model)
+    rng = np.random.default_rng(1)
+    hist = rng.standard_normal((4, 3))
+    hist[1, 2] = np.nan
+    hist[:, 0] = np.nan  # a channel lost in the whole history: the model's steady state fills it
+    for c in (py, lib):
+        c.reset(hist, np.array([[0.1, 0.2], [0.0, 0.5]]))
+    for _ in range(20):
+        y = rng.standard_normal(3)
+        y[rng.integers(3)] = np.nan
+        u_py, u_c = py.step(y, np.ones(3)), lib.step(y, np.ones(3))
+        np.testing.assert_allclose(lib.status.estimate, py.estimator.z, atol=1e-9)
+        np.testing.assert_allclose(lib.status.disturbance, py.estimator.disturbance, atol=1e-9)
+        np.testing.assert_allclose(u_c, u_py, atol=TOL)
+
+
+def test_forced_solver_failure_gives_the_same_fallback(linear):
+    """An iteration cap of 0 from step 60: the plan shifted for N - 1 steps, then the reference input."""
+    A0, B0, model, _, lib = linear
+    py = _linear_controller(model, solver="kqp")
+    lib.set_max_iter(1000)
+
+    def fail_from_60(k):
+        if k == 60:
+            py.mpc.backend.set_limits(max_iter=0, time_limit=None)
+            lib.set_max_iter(0)
+
+    (u_py, st_py), (u_c, st_c) = _linear_run(A0, B0, [py, lib], steps=90, hook=fail_from_60)
+    lib.set_max_iter(1000)
+    kinds_py = [s.fallback for s in st_py]
+    kinds_c = [s.fallback for s in st_c]
+    assert kinds_c == kinds_py
+    assert kinds_c[59] is None and kinds_c[60:67] == ["shifted_plan"] * 7 and kinds_c[67] == "reference_input"
+    np.testing.assert_allclose(u_c, u_py, atol=TOL)
+    assert np.all(u_c >= [-1.0, -0.5]) and np.all(u_c <= [1.0, 0.8])
+
+
+def test_library_builds_as_strict_c99_with_make_and_runs_its_example(linear):
+    _, _, _, out, _ = linear
+    cc = find_compiler()
+    sources = ["kmpc.c", "kqp.c", "kmpc_data.c", "example_loop.c"]
+    for flags in ([], ["-DKOOPMPC_FLOAT"]):
+        res = subprocess.run([cc, "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", *flags, *sources, "-lm",
+                              "-o", "example"], cwd=out, capture_output=True, text=True)  # fmt: skip
+        assert res.returncode == 0, res.stderr
+        run = subprocess.run(["./example"], cwd=out, capture_output=True, text=True, timeout=30)
+        assert run.returncode == 0 and "per step" in run.stdout
+    if shutil.which("make"):
+        res = subprocess.run(["make", "-s", f"CC={cc}"], cwd=out, capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        assert (out / "libkmpc.a").is_file()
+
+
+def test_reset_and_step_check_their_arguments(linear):
+    *_, lib = linear
+    with pytest.raises(KoopmpcError, match="u_held"):
+        lib.reset(np.zeros((1, 3)), u_held=[2.0, 0.0])
+    lib.reset(np.zeros((1, 3)))
+    with pytest.raises(KoopmpcError, match="y_ref"):
+        lib.step(np.zeros(3), np.full(3, np.nan))
+    with pytest.raises(KoopmpcError, match="preview"):
+        lib.step(np.zeros(3), np.arange(6.0).reshape(2, 3))
+    with pytest.raises(KoopmpcError, match="shape"):
+        lib.step(np.zeros(4), np.zeros(3))
+
+
+def test_no_compiler_fails_loudly(monkeypatch, linear):
+    monkeypatch.setenv("CC", "no-such-compiler-koopmpc")
+    with pytest.raises(CompilerNotFoundError, match="no C compiler found"):
+        find_compiler()
+    with pytest.raises(CompilerNotFoundError):
+        load_c(linear[3])
+
+
+def test_unsupported_controllers_are_refused(tmp_path):
+    _, _, model = _linear_system()
+    ctrl = _linear_controller(model)
+    ctrl.estimator._mode = "time_varying"
+    with pytest.raises(KoopmpcError, match="steady-state filter"):
+        export_c(ctrl, tmp_path)
+    with pytest.raises(KoopmpcError, match="controller must have"):
+        export_c(object(), tmp_path)
+
+
+# ---------------------------------------------------------------------- the QP solver alone
+def _random_qp(rng, N, m, rate):
+    nv = N * m
+    G = rng.standard_normal((nv, nv))
+    H = G @ G.T + 0.1 * np.eye(nv)
+    rows = []
+    if rate:
+        for k in range(1, N):
+            for j in range(m):
+                r = np.zeros(nv)
+                r[k * m + j], r[(k - 1) * m + j] = 1.0, -1.0
+                rows.append(r)
+    A = np.array(rows) if rows else None
+    nr = len(rows)
+    lo = np.concatenate([np.full(nv, -1.0), np.full(nr, -0.3)])
+    hi = np.concatenate([np.full(nv, 1.0), np.full(nr, 0.3)])
+    return H, A, lo, hi
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), N=st.integers(1, 10), m=st.integers(1, 3), rate=st.booleans())
+def test_kqp_solves_box_and_rate_qps_exactly(seed, N, m, rate):
+    """KKT conditions hold to 1e-9 and the solution equals DAQP's, over warm-started sequences."""
+    import daqp
+
+    from koopmpc.control.qp import make_solver
+
+    rng = np.random.default_rng(seed)
+    H, A, lo, hi = _random_qp(rng, N, m, rate)
+    nv = H.shape[0]
+    solver = make_solver("kqp")
+    solver.setup(H, A, lo, hi)
+    A_all = np.vstack([np.eye(nv)] + ([A] if A is not None else []))
+    for rep in range(4):
+        q = 5.0 * rng.standard_normal(nv)
+        x, info = solver.solve(q, None, None, warm_start=None if rep == 0 else (None, None))
+        assert info.success
+        lam = info.dual
+        ax = A_all @ x
+        assert np.all(ax >= lo - 1e-9) and np.all(ax <= hi + 1e-9)  # primal feasible
+        np.testing.assert_allclose(H @ x + q + A_all.T @ lam, 0.0, atol=1e-9)  # stationary
+        assert np.all(np.abs(ax - hi)[lam > 1e-12] < 1e-9) and np.all(np.abs(ax - lo)[lam < -1e-12] < 1e-9)
+        sense = np.zeros(lo.size, dtype=np.intc)
+        x_ref, _, flag, _ = daqp.solve(H, q, np.zeros((0, nv)) if A is None else A, hi, lo, sense, primal_tol=1e-12)
+        assert flag == 1
+        np.testing.assert_allclose(x, x_ref, atol=1e-8)
+
+
+# ---------------------------------------------------------------------- the simulated arm
+@pytest.fixture(scope="module")
+def arm(tmp_path_factory):
+    pytest.importorskip("mujoco")
+    from koopmpc.datasets import paper_dataset
+    from koopmpc.fit import fit_hdmd
+    from koopmpc.plants import HelicalArm
+    from koopmpc.spectral import reduce
+
+    data = paper_dataset(60.0, marker_noise_mm=0.1, seed=5, progress=False)
+    train, verify = data.split(0.5)
+    full = fit_hdmd(train, Delays(2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        reduced = reduce(full, 16, train)
+    rest = HelicalArm(seed=3).reset()
+    return {"models": {"full": full, "reduced": reduced}, "verify": verify, "rest": rest,
+            "tmp": tmp_path_factory.mktemp("arm")}  # fmt: skip
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("which", ["full", "reduced"])
+def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, record_property):
+    """300 closed-loop steps with 0.1 mm noise and 10% lost markers; float build's error reported."""
+    from koopmpc.loop import run_controller
+    from koopmpc.plants import HelicalArm
+
+    model, im = arm["models"][which], InputMap.valves()
+    options = {"input_map": im, "rest_output": arm["rest"]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        py = KoopmanController(model, arm["verify"], **options)
+        py_kqp = KoopmanController(model, arm["verify"], solver="kqp", **options)
+    out = export_c(py, arm["tmp"] / which)
+    libs = {"double": load_c(out), "float": load_c(out, float_build=True)}
+    y_ref = arm["rest"] + np.tile([15.0, 0.0, -5.0], 15)
+    res = run_controller(HelicalArm(seed=4, dropout=0.1), py, y_ref, 300, warmup_steps=5)
+    assert np.isnan(res.y).mean() > 0.05  # markers were lost
+    # the same start and measurements for the others
+    plant = HelicalArm(seed=4, dropout=0.1)
+    history = [plant.reset()] + [plant.step(im.plant_inputs(im.lower)) for _ in range(5)]
+    start = np.vstack(history[:-1])
+    U = {}
+    for name, c in {"kqp": py_kqp, **libs}.items():
+        c.reset(start, np.tile(im.lower, (len(start), 1)), u_held=im.lower)
+        U[name] = np.array([c.step(res.y[k], y_ref) for k in range(300)])
+        assert np.all(U[name] >= im.lower - 1e-7) and np.all(U[name] <= im.upper + 1e-7)
+    assert np.abs(U["double"] - U["kqp"]).max() < TOL
+    assert np.abs(U["double"] - res.u).max() < TOL
+    assert np.all(U["double"] >= im.lower) and np.all(U["double"] <= im.upper)  # exactly, in double
+    float_error = float(np.abs(U["float"] - res.u).max())
+    record_property(f"float_build_max_abs_du_{which}", float_error)
+    print(f"{which}: float build max |du| = {float_error:.2e}")
+    assert np.isfinite(float_error)
