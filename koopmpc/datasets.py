@@ -105,12 +105,13 @@ def paper_dataset(
     duration_s = positive_float(duration_s, "duration_s")
     seed = positive_int(seed, "seed", minimum=0)
     params = params or ArmParameters()
-    n_half = round(duration_s / 2.0 / SAMPLE_PERIOD_S)
+    half = duration_s / 2.0 / SAMPLE_PERIOD_S  # samples per regime (inf for absurd durations)
+    # inputs, markers and their copies while joining chunks: about 3 (3 + 45) floats per sample
+    check_allocation(2.0 * half * 3 * (N_MUSCLES + 45) * 8, f"simulating {duration_s:g} s of arm data",
+                     "choose a shorter duration")
+    n_half = round(half)
     if n_half < 2:
         raise KoopmpcError(f"duration_s must give at least 2 samples per regime, got {duration_s} s")
-    # inputs, markers and their copies while joining chunks: about 3 (3 + 45) floats per sample
-    check_allocation(2.0 * n_half * 3 * (N_MUSCLES + 45) * 8, f"simulating {duration_s:g} s of arm data",
-                     "choose a shorter duration")
     record = {
         "recipe": "paper_dataset",
         "recipe_version": DATASET_RECIPE_VERSION,

@@ -99,8 +99,9 @@ def test_sizes_that_cannot_be_allocated_are_refused_before_any_work(tmp_path, ca
         raise AssertionError("simulated although the size was refused")
 
     monkeypatch.setattr(koopmpc.datasets, "gaussian_sum", never)
-    assert main(["simulate", "--duration", "1e12", "--out", str(tmp_path)]) == 2
-    assert "needs" in _error_line(capsys, "simulate") and not list(tmp_path.iterdir())
+    for duration in ("1e12", "1e308"):
+        assert main(["simulate", "--duration", duration, "--out", str(tmp_path)]) == 2
+        assert "needs" in _error_line(capsys, "simulate") and not list(tmp_path.iterdir())
 
 
 def test_fit_window_and_memory_checks(tmp_path, capsys):
