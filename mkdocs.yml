@@ -11,6 +11,7 @@ nav:
   - Architecture: architecture.md
   - The simulated arm: plant.md
   - Your own robot's data: own-data.md
+  - Choosing the lifting (model selection): selection.md
   - Files and safety: files.md
   - Reproduction results: reproduction.md
   - Closed-loop control: closed_loop.md

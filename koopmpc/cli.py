@@ -108,6 +108,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 def cmd_fit(args: argparse.Namespace) -> int:
     from koopmpc.fit import fit_hdmd
 
+    if args.select:
+        from koopmpc.experiments.selection_study import run_select_command
+
+        return run_select_command(args, _load_data(args.data))
     path = args.outputs.claim("model.npz")
     data = _load_data(args.data)
     train, test = data.split(args.train_fraction, per_episode=data.n_episodes > 1)
@@ -206,6 +210,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--order", type=int_at_least(1), default=2, help="monomial/polynomial order")
     p.add_argument("--ridge", type=float_in(0), default=0.0)
     p.add_argument("--train-fraction", type=float_in(0, 1, open_low=True, open_high=True), default=0.5)
+    p.add_argument("--select", action="store_true",
+                   help="choose observables and regularisation by multi-step prediction on held-out episodes "
+                   "(koopmpc.selection.select, default search space; --observables/--delays/--ridge are ignored)")
+    p.add_argument("--horizon", type=int_at_least(1), default=30,
+                   help="with --select: prediction horizon of the score in samples (default 30)")
+    p.add_argument("--folds", type=int_at_least(2), default=5, help="with --select: cross-validation folds (default 5)")
+    p.add_argument("--executor", choices=["process", "sequential", "dask"], default="process",
+                   help="with --select: where the candidates run (default process)")
     _add_common(p)
     p.set_defaults(func=cmd_fit, inputs=("data",))
 

@@ -350,6 +350,14 @@ def _step_closed_loop(ctx: _Context) -> None:
     ctx.report.append(result["report"])
 
 
+def _step_selection(ctx: _Context) -> None:
+    from koopmpc.experiments.selection_study import run_selection_study
+
+    result = run_selection_study(ctx)
+    ctx.summary["selection"] = result["summary"]
+    ctx.report.append(result["report"])
+
+
 def _step_reduction_tradeoff(ctx: _Context) -> None:
     from koopmpc.experiments.reduction_study import run_tradeoff
 
@@ -368,6 +376,7 @@ STEPS = (
     ("open-loop LQR poses", _step_poses),
     ("closed-loop MPC", _step_closed_loop),
     ("reduction trade-off", _step_reduction_tradeoff),
+    ("model selection", _step_selection),
 )
 
 

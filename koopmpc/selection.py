@@ -141,7 +141,9 @@ def _delay_accumulator(obs: Delays, M: np.ndarray | None, L: int, y: np.ndarray,
     else:
         head = y.shape[0]
     if head > obs.offset + 1:
-        acc.add_dataset(Dataset(y[:head], u[:head], dt))
+        # a few pairs: lifted directly (the Hankel path's recursion would cost more here)
+        for chunk in obs.snapshot_chunks(Dataset(y[:head], u[:head], dt)):
+            acc.add(chunk)
     return acc
 
 

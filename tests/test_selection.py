@@ -181,3 +181,18 @@ def test_bad_data_and_candidate():
         Candidate(Delays(1), rcond=-1.0)
     with pytest.raises(KoopmpcError, match="candidate"):
         cross_validation_models(_system(4), Delays(1))
+
+
+def test_cli_fit_select(tmp_path, capsys):
+    from koopmpc.cli import main
+
+    path = _system(4, m=1, noise=0.01, lengths=(300, 260)).save(tmp_path / "data.npz")
+    out = tmp_path / "out"
+    argv = ["fit", str(path), "--select", "--horizon", "5", "--folds", "2", "--executor", "sequential",
+            "--out", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    doc = json.loads(printed[printed.index("{"):])
+    assert doc["selected"] == json.loads((out / "selection.json").read_text())["best"]["description"]
+    assert KoopmanModel.load(out / "model.npz").n_lift > 0 and (out / "selection_scores.png").is_file()
+    assert main(argv) == 2  # outputs are not overwritten without --force
