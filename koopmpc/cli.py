@@ -155,6 +155,7 @@ def cmd_control(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from koopmpc.reproduce import ReproduceConfig, run_reproduction
 
+    args.outputs.require_empty()  # a run writes dozens of figures and tables: a new folder per run
     args.outputs.check_all(["report.md", "summary.json"])
     config = ReproduceConfig.quick(seed=args.seed) if args.quick else ReproduceConfig.full(seed=args.seed)
     if args.noise_mm is not None:
@@ -167,7 +168,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         from koopmpc.reproduce import export_report
 
         command = "koopmpc reproduce" + (" --quick" if args.quick else "") + f" --seed {args.seed} --out {args.out}"
-        command += f" --export-docs {args.export_docs}"
+        command += (" --force" if args.force else "") + f" --export-docs {args.export_docs}"
         print(f"wrote {export_report(args.out, args.export_docs, command=command)}")
     return 0
 

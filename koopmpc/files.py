@@ -270,6 +270,22 @@ class OutputFolder:
             with contextlib.suppress(OSError):
                 folder.rmdir()  # only succeeds when empty
 
+    def require_empty(self) -> None:
+        """For commands that write a whole folder of results: refuse a non-empty folder unless ``force``.
+
+        Raises
+        ------
+        OutputExistsError
+            If the folder holds any entry and ``force`` is off.
+        """
+        entries = sorted(p.name for p in self.root.iterdir()) if self.root.is_dir() else []
+        if entries and not self.force:
+            shown = ", ".join(entries[:3]) + (", ..." if len(entries) > 3 else "")
+            raise OutputExistsError(
+                f"--out {str(self.root)!r} already holds files ({shown}); this command writes a whole "
+                "folder of results: choose a new --out or pass --force to overwrite them"
+            )
+
     def check_all(self, names: Iterable[str | Path]) -> None:
         """Claim every name now, so a refusal comes before any expensive work."""
         for name in names:

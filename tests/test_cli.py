@@ -168,3 +168,10 @@ def test_a_bug_shows_its_traceback_and_says_so(tmp_path, capsys, monkeypatch, da
     err = capsys.readouterr().err
     assert "Traceback" in err and "ZeroDivisionError: oops" in err
     assert err.strip().splitlines()[-1].startswith("koopmpc fit: internal error: this is a bug in koopmpc")
+
+
+def test_reproduce_refuses_a_folder_with_earlier_results(tmp_path, capsys):
+    (tmp_path / "report.md").write_text("an earlier run")
+    assert main(["reproduce", "--quick", "--out", str(tmp_path)]) == 2
+    assert "already holds files (report.md)" in _error_line(capsys, "reproduce")
+    assert (tmp_path / "report.md").read_text() == "an earlier run"

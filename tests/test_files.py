@@ -166,3 +166,12 @@ def test_output_folder_checks_the_folder_first(tmp_path, monkeypatch):
     out = OutputFolder(tmp_path / "new" / "run").prepare()
     out.discard_if_empty()  # a failed run leaves no empty folders it created
     assert not (tmp_path / "new").exists()
+
+
+def test_whole_folder_commands_want_an_empty_folder(tmp_path):
+    OutputFolder(tmp_path / "new").prepare().require_empty()
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "fig.png").write_bytes(b"x")
+    with pytest.raises(OutputExistsError, match=r"already holds files \(fig.png\)"):
+        OutputFolder(tmp_path / "old").prepare().require_empty()
+    OutputFolder(tmp_path / "old", force=True).prepare().require_empty()
