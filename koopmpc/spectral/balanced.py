@@ -140,10 +140,11 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
     return T, P, info
 
 
-#: Weight of the dynamic-consistency term of :func:`regression_lift` (balanced coordinates). On the
-#: simulated arm (16 states) 0.01 / 1 / 10 gave one-step errors 0.30 / 0.42 / 0.62 mm but process-noise
-#: traces 95 / 8.8 / 4.9 (the projector: 1.36 mm, 47): 10 keeps the filter's model consistent.
-LIFT_CONSISTENCY = 10.0
+#: Weight of the dynamic-consistency term of :func:`regression_lift` per reduced state relative to
+#: one output (the term is scaled by ``p / r``). On the simulated arm (16 states, weights 0.01 / 1 / 10
+#: after scaling) one-step errors were 0.30 / 0.42 / 0.62 mm and the filter's process-noise traces
+#: 95 / 8.8 / 4.9 (the projector: 1.36 mm, 47); only the consistent lifts worked in closed loop.
+LIFT_CONSISTENCY = 3.5
 
 
 def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarray, data: Any, P: np.ndarray, *,
@@ -156,8 +157,9 @@ def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarra
     + mu ||L z_{t+1} - A_r L z_t - B_r u_t||^2``:
 
     the reduced model's error in the current and the next output from ``x_t = L z_t``, and
-    ``mu`` (``consistency``) times the lifted states' disagreement with the reduced dynamics, a
-    least-squares state estimate from the measured history. The oblique projector ``P`` of a
+    ``mu = consistency * p / r`` times the lifted states' disagreement with the reduced dynamics
+    (the same weight per reduced state as per output whatever ``r``), a least-squares state
+    estimate from the measured history. The oblique projector ``P`` of a
     balanced truncation reads the data's weakly controllable directions with large gains and
     loses the dropped states' share of the outputs; a fit of the outputs alone (``mu = 0``) is
     not consistent with the dynamics, so the residuals a Kalman filter takes as process noise
@@ -180,6 +182,7 @@ def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarra
     mu = float(consistency)
     if not np.isfinite(mu) or mu < 0:
         raise KoopmpcError(f"consistency must be a finite number >= 0, got {consistency}")
+    mu *= C_r.shape[0] / max(r, 1)
     G, Gn, X = np.zeros((n, n)), np.zeros((n, n)), np.zeros((n, n))
     ZY, ZYn = np.zeros((n, C_r.shape[0])), np.zeros((n, C_r.shape[0]))
     ZU, ZnU = np.zeros((n, B_r.shape[1])), np.zeros((n, B_r.shape[1]))
