@@ -50,36 +50,37 @@ def _timed(fn, reps: int) -> np.ndarray:
     return out * 1e6
 
 
-def run(quick: bool = False) -> list[dict]:
-    """Median per-sample time (us) of step (filter + MPC), filter update and MPC solve, per model."""
+def _measure(model, verify, reps: int) -> dict:
+    """Median times (us) of one model's controller step, filter update and MPC solve."""
     from koopmpc import NumericalWarning
     from koopmpc.control import InputMap, KoopmanController
 
-    models, verify = _models(quick)
-    y_all = verify.episodes[-1].y
-    u_all = verify.episodes[-1].u
-    reps = 200 if quick else 1500
+    y_all, u_all = verify.episodes[-1].y, verify.episodes[-1].u
     y_ref = y_all[len(y_all) // 2]
     im = InputMap.valves()
-    rows = []
-    for key, model in models.items():
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", NumericalWarning)
-            ctrl = KoopmanController(model, verify, input_map=im, reconstruction_noise=False)
-            h = model.observables.history_length
-            ctrl.reset(y_all[:h], np.clip(u_all[: h - 1], im.lower, im.upper))
-            for i in range(20):  # warm caches
-                ctrl.step(y_all[h + i], y_ref)
-            step = _timed(lambda i: ctrl.step(y_all[h + 20 + i % 2000], y_ref), reps)
-            est = ctrl.estimator
-            u = np.clip(u_all[0], im.lower, im.upper)
-            update = _timed(lambda i: est.update(y_all[h + i % 2000], u), reps)
-            z, d = est.z, getattr(est, "disturbance", None)
-            mpc = _timed(lambda i: ctrl.mpc.step(z, y_ref, disturbance=d), reps)
-        rows.append({"benchmark": "reduction", "case": key, "n": int(model.n_lift),
-                     "median_us": float(np.median(step)), "p95_us": float(np.percentile(step, 95)),
-                     "filter_median_us": float(np.median(update)), "mpc_median_us": float(np.median(mpc)),
-                     "reps": reps})
+    h = model.observables.history_length
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        ctrl = KoopmanController(model, verify, input_map=im, reconstruction_noise=False)
+        ctrl.reset(y_all[:h], np.clip(u_all[: h - 1], im.lower, im.upper))
+        for i in range(20):  # warm caches
+            ctrl.step(y_all[h + i], y_ref)
+        step = _timed(lambda i: ctrl.step(y_all[h + 20 + i % 2000], y_ref), reps)
+        est = ctrl.estimator
+        u = np.clip(u_all[0], im.lower, im.upper)
+        update = _timed(lambda i: est.update(y_all[h + i % 2000], u), reps)
+        z, d = est.z, getattr(est, "disturbance", None)
+        mpc = _timed(lambda i: ctrl.mpc.step(z, y_ref, disturbance=d), reps)
+    return {"median_us": float(np.median(step)), "p95_us": float(np.percentile(step, 95)),
+            "filter_median_us": float(np.median(update)), "mpc_median_us": float(np.median(mpc))}
+
+
+def run(quick: bool = False) -> list[dict]:
+    """Median per-sample time (us) of step (filter + MPC), filter update and MPC solve, per model."""
+    models, verify = _models(quick)
+    reps = 200 if quick else 1500
+    rows = [{"benchmark": "reduction", "case": key, "n": int(model.n_lift), **_measure(model, verify, reps),
+             "reps": reps} for key, model in models.items()]
     full = next(r for r in rows if r["case"] == "full")["median_us"]
     for r in rows:
         r["ratio_to_full"] = full / r["median_us"]
