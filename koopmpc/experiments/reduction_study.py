@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from koopmpc.errors import NumericalWarning
+from koopmpc.errors import KoopmpcError, NumericalWarning
 
 __all__ = ["BEST_METHOD", "OTHER_METHODS", "model_key", "reduce_all", "run_reduction_spectrum", "run_tradeoff"]
 
@@ -347,3 +347,100 @@ def _claims(by_key: Mapping[str, Any], sizes: Sequence[int], ctx: Any) -> str:
             + (("; cost per sample " + ", ".join(f"{k}: {_fmt(v, 3)} us" for k, v in cost.items())) if cost else "")
             + ".")
     return "\n".join(out)
+
+
+# ============================================================================ closed-loop check
+def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, seconds: float = 30.0,
+                      marker_noise_mm: float = 0.1, **controller_options: Any) -> list[dict[str, Any]]:
+    """Every model in closed loop on both poses, nominal and mismatched arm, with the same controller settings.
+
+    The arm's :func:`~koopmpc.experiments.closed_loop.arm_controller` (the library's
+    :class:`~koopmpc.control.KoopmanController` defaults, identical for every model) on the
+    closed-loop study's arms (seed ``seed + 101``, marker noise, 10% lost readings), and the
+    pose study's open-loop LQR plan of the same model on the same arms.
+
+    Returns
+    -------
+    list of dict
+        One row per (model, arm, pose): steady-state and RMS error (mm) closed and open loop,
+        the controller's median time per sample (ms).
+    """
+    from koopmpc.estimation.noise import noise_model
+    from koopmpc.experiments.closed_loop import ArmSpec, arm_controller, run_open_loop_lqr, run_pose_controller
+    from koopmpc.experiments.poses import ARM_SEED_OFFSET, choose_poses
+
+    nominal = ArmSpec(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm)
+    mismatched = ArmSpec.mismatched(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm)
+    probe = nominal()
+    probe.reset()
+    rest_y = np.asarray(probe.markers_mm, dtype=float)
+    poses = choose_poses(verify, seed=seed, rest_y=rest_y)
+    rows = []
+    for key, model in models.items():
+        ctrl = arm_controller(model, noise_model(model, verify), rest_output=rest_y, **controller_options)
+        for arm in (nominal, mismatched):
+            for name, pose in poses.items():
+                closed = run_pose_controller(ctrl, arm, pose, seconds, model_label=key)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", NumericalWarning)
+                    try:
+                        opened = run_open_loop_lqr(model, arm, pose, seconds, rest_output=rest_y, model_label=key)
+                        open_ss, open_rms = opened.steady_state_error_mm, opened.rms_error_mm
+                    except KoopmpcError:  # an LQR that cannot be built is reported as missing
+                        open_ss = open_rms = None
+                rows.append({"model": key, "n_lift": int(model.n_lift), "arm": arm.label, "pose": name,
+                             "steady_state_mm": closed.steady_state_error_mm, "rms_mm": closed.rms_error_mm,
+                             "step_ms": closed.step_time_ms.get("median"),
+                             "open_loop_steady_state_mm": open_ss, "open_loop_rms_mm": open_rms})
+    return rows
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m koopmpc.experiments.reduction_study``: one-step errors and the closed-loop check."""
+    import argparse
+
+    from koopmpc.datasets import paper_dataset
+    from koopmpc.experiments.observables_study import add_marker_noise
+    from koopmpc.fit import fit_hdmd
+    from koopmpc.observables import Delays
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--duration", type=float, default=1800.0, help="seconds of simulated data (paper: 1800)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sizes", default="16", help="comma-separated reduced sizes")
+    ap.add_argument("--methods", default="modes,pod,balanced")
+    ap.add_argument("--cache", default=None, help="folder caching the simulated data")
+    ap.add_argument("--no-closed-loop", action="store_true")
+    ap.add_argument("--closed-loop-models", default=None, help="comma-separated keys to run in closed loop "
+                    "(default: all)")
+    ap.add_argument("--out", default=None, help="JSON file for the rows")
+    args = ap.parse_args(argv)
+    clean = paper_dataset(args.duration, marker_noise_mm=0.0, seed=args.seed, cache_dir=args.cache, progress=False)
+    tr, ve = clean.split(0.5, per_episode=True)
+    train, verify = add_marker_noise(tr, 0.1, seed=args.seed + 1), add_marker_noise(ve, 0.1, seed=args.seed + 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        full = fit_hdmd(train, Delays(10))
+    sizes = [int(s) for s in args.sizes.split(",") if s]
+    models = {"full": full, **reduce_all(full, train, sizes, [m for m in args.methods.split(",") if m])}
+    f1 = full.one_step_errors(verify).rmse
+    out: dict[str, Any] = {"one_step_rmse_mm": {}, "closed_loop": []}
+    for key, model in models.items():
+        e = model.one_step_errors(verify).rmse
+        out["one_step_rmse_mm"][key] = e
+        print(f"{key:>12} n={model.n_lift:>3} one-step RMSE {e:.4f} mm ({e / f1:.2f}x full), "
+              f"transfer-matrix error {frequency_response_error(full, model):.3f}", flush=True)
+    if not args.no_closed_loop:
+        keys = args.closed_loop_models.split(",") if args.closed_loop_models else list(models)
+        for row in closed_loop_check({k: models[k] for k in keys}, verify, seed=args.seed):
+            out["closed_loop"].append(row)
+            print(f"{row['model']:>12} {row['arm']:>10} {row['pose']:>9}: closed {row['steady_state_mm']:.2f} / "
+                  f"{row['rms_mm']:.2f} mm, open {_fmt(row['open_loop_steady_state_mm'])} / "
+                  f"{_fmt(row['open_loop_rms_mm'])} mm, {_fmt(row['step_ms'])} ms", flush=True)
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - command line
+    raise SystemExit(main())
