@@ -80,7 +80,7 @@ def linear(tmp_path_factory):
 def test_linear_system_commands_equal_the_python_controllers(linear):
     A0, B0, model, _, lib = linear
     py_daqp = _linear_controller(model)
-    py_kqp = _linear_controller(model, solver="kqp")
+    py_kqp = _linear_controller(model, solver="kqp", solver_options={"stage_vars": 2})  # the C solver's setting
     (u_daqp, st_daqp), (u_kqp, _), (u_c, st_c) = _linear_run(A0, B0, [py_daqp, py_kqp, lib])
     assert np.abs(u_c - u_kqp).max() < TOL
     assert np.abs(u_c - u_daqp).max() < TOL
@@ -260,7 +260,7 @@ def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, recor
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumericalWarning)
         py = KoopmanController(model, arm["verify"], **options)
-        py_kqp = KoopmanController(model, arm["verify"], solver="kqp", **options)
+        py_kqp = KoopmanController(model, arm["verify"], solver="kqp", solver_options={"stage_vars": 3}, **options)
     out = export_c(py, arm["tmp"] / which)
     libs = {"double": load_c(out), "float": load_c(out, float_build=True)}
     y_ref = arm["rest"] + np.tile([15.0, 0.0, -5.0], 15)

@@ -60,6 +60,19 @@ def _lift_structure(model: Any) -> dict[str, Any]:
     return {"n_delays": d, "input_delays": du, "projection": projection}
 
 
+#: Default of the exported solver: after a solve of more than this many iterations the next one
+#: starts from its active set shifted by one stage (``bench_export.py``).
+SHIFT_AFTER = 8
+
+
+def _shift_after(mpc: Any) -> int:
+    """The shifted-warm-start threshold: the Python backend's when it is ``kqp``, else the default."""
+    backend = getattr(mpc, "backend", None)
+    if getattr(backend, "name", None) == "kqp":
+        return int(backend.shift_after) if backend.stage_vars > 0 else 1 << 30
+    return SHIFT_AFTER
+
+
 def controller_data(controller: Any) -> dict[str, Any]:
     """Everything the C library needs from ``controller`` (sizes and arrays), checked.
 
@@ -146,7 +159,7 @@ def controller_data(controller: Any) -> dict[str, Any]:
         "NBASE": (lift["n_delays"] + 1) * p + lift["input_delays"] * mb,
         "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
         "NCOPY": int(copy_dst.size), "NHCOLS": int(h_cols.size), "NFCOLS": int(f_cols.size),
-        "DIST": 1 if kind == "output" else 0,
+        "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc),
     }  # fmt: skip
     real, integer = "kqp_real", "int"
     arrays: dict[str, tuple[str, np.ndarray]] = {

@@ -29,9 +29,11 @@ class _KQP(ctypes.Structure):
         ("nv", ctypes.c_int), ("nr", ctypes.c_int),
         ("J0", ctypes.c_void_p), ("row_ptr", ctypes.c_void_p), ("row_idx", ctypes.c_void_p),
         ("row_val", ctypes.c_void_p), ("max_iter", ctypes.c_int), ("tol", ctypes.c_double),
+        ("stage_vars", ctypes.c_int), ("stage_rows", ctypes.c_int), ("shift_after", ctypes.c_int),
         *[(name, ctypes.c_void_p) for name in ("J", "R", "x", "d", "z", "r", "u", "tmp", "slack", "dummy",
-                                               "act", "pos")],
+                                               "act", "pos", "list")],
         ("nact", ctypes.c_int), ("status", ctypes.c_int), ("iterations", ctypes.c_int),
+        ("iterations_prev", ctypes.c_int),
     ]  # fmt: skip
 
 
@@ -81,6 +83,12 @@ class KQPSolver:
     ----------
     tol : float
         Constraint-violation tolerance in the rows' units (duty cycles for the MPC).
+    stage_vars : int
+        Variables per MPC stage (``m``; 0: no shifted warm start). With it, a solve that needed
+        more than ``shift_after`` iterations hands the next one its active set moved one stage
+        earlier (the MPC problem one sample later) instead of the set itself.
+    shift_after : int
+        See ``stage_vars``.
 
     Notes
     -----
@@ -91,8 +99,9 @@ class KQPSolver:
     name = "kqp"
     wants_warm_guess = False  # keeps its own active set
 
-    def __init__(self, tol: float = 1e-11) -> None:
+    def __init__(self, tol: float = 1e-11, stage_vars: int = 0, shift_after: int = 8) -> None:
         self.tol = float(tol)
+        self.stage_vars, self.shift_after = int(stage_vars), int(shift_after)
         self._max_iter = 1000
         self._s: _KQP | None = None
 
@@ -113,6 +122,13 @@ class KQPSolver:
         self._lib.kqp_setup(ctypes.byref(self._s), nv, nr, self._J0.ctypes.data, *(a.ctypes.data for a in self._rows),
                             self._mem.ctypes.data, self._imem.ctypes.data)
         self._s.tol = self.tol
+        if self.stage_vars > 0:
+            if nv % self.stage_vars:
+                raise KoopmpcError(f"stage_vars = {self.stage_vars} does not divide the {nv} variables")
+            stages = nv // self.stage_vars
+            self._s.stage_vars = self.stage_vars
+            self._s.stage_rows = nr // (stages - 1) if stages > 1 else 0
+            self._s.shift_after = self.shift_after
         self._s.max_iter = self._max_iter
         self._nv, self._nr = nv, nr
         self._set_bounds(l, u)

@@ -41,8 +41,13 @@ int kmpc_init(kmpc_t *c)
     int q;
     memset(c, 0, sizeof(*c));
     for (q = 0; q < KMPC_NQP; ++q)
+    {
         kqp_setup(&c->qp[q], KMPC_NV, KMPC_NR, kmpc_qp_J0[q], kmpc_rate_ptr, kmpc_rate_idx, kmpc_rate_val,
                   c->qp_mem[q], c->qp_imem[q]);
+        c->qp[q].stage_vars = KMPC_M;
+        c->qp[q].stage_rows = KMPC_HOR > 1 ? KMPC_NR / (KMPC_HOR - 1) : 0;
+        c->qp[q].shift_after = KMPC_SHIFT_AFTER;
+    }
     return KMPC_OK;
 }
 

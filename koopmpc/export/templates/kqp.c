@@ -46,6 +46,9 @@ void kqp_setup(kqp_t *s, int nv, int nr, const kqp_real *J0, const int *row_ptr,
     s->dummy = s->slack + (nv + nr);
     s->act = imem;
     s->pos = imem + nv;
+    s->list = imem + nv + (nv + nr);
+    s->stage_vars = s->stage_rows = 0;
+    s->shift_after = 8;
     s->status = 0;
     s->iterations = 0;
     kqp_cold(s);
@@ -226,11 +229,43 @@ static void active_set_solution(kqp_t *s, const kqp_real *x_unc, const kqp_real 
     }
 }
 
+/* move the active set one stage earlier (the last stage kept too): only the constraints that
+ * differ are removed and added, so a set that moves along the horizon costs a few updates */
+static void shift_active_set(kqp_t *s)
+{
+    int nv = s->nv, nc = s->nv + s->nr, m = s->stage_vars, rr = s->stage_rows, N = nv / m, n = 0, i;
+    kqp_real *want = s->slack; /* per constraint: 0, or 1 + side in the shifted set */
+    for (i = 0; i < nc; ++i) want[i] = 0;
+    for (i = 0; i < s->nact; ++i) {
+        int c = s->act[i] >> 1, side = s->act[i] & 1, k;
+        if (c < nv) {
+            k = c / m;
+            if (k > 0 && want[c - m] == 0) want[c - m] = 1 + side, s->list[n++] = 2 * (c - m) + side;
+            if (k == N - 1 && want[c] == 0) want[c] = 1 + side, s->list[n++] = 2 * c + side;
+        } else if (rr > 0) {
+            k = (c - nv) / rr; /* rows of stage k + 1 */
+            if (k > 0 && want[c - rr] == 0) want[c - rr] = 1 + side, s->list[n++] = 2 * (c - rr) + side;
+            if (k == N - 2 && want[c] == 0) want[c] = 1 + side, s->list[n++] = 2 * c + side;
+        }
+    }
+    for (i = s->nact - 1; i >= 0; --i) {
+        int c = s->act[i] >> 1, side = s->act[i] & 1;
+        if (want[c] != 1 + side) drop_constraint(s, i);
+    }
+    for (i = 0; i < n && s->nact < nv; ++i) {
+        int c = s->list[i] >> 1, side = s->list[i] & 1;
+        if (s->pos[c] >= 0) continue;
+        compute_d(s, c, side);
+        add_constraint(s, c, side, 0); /* a dependent one is not added */
+    }
+}
+
 int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub, const kqp_real *rl,
                   const kqp_real *ru)
 {
     int nv = s->nv, nc = s->nv + s->nr, iter = 0, i;
     kqp_real *x = s->x;
+    s->iterations_prev = s->iterations;
     s->iterations = 0;
     if (s->max_iter <= 0) {
         s->status = KQP_ITER_LIMIT;
@@ -242,7 +277,9 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
             return s->status;
         }
     }
-    /* warm start: the previous active set, its multipliers made non-negative by removals */
+    /* warm start: the previous active set (or, after a long solve, that set one stage earlier),
+     * its multipliers made non-negative by removals */
+    if (s->stage_vars > 0 && s->iterations_prev > s->shift_after && s->nact > 0) shift_active_set(s);
     active_set_solution(s, x_unc, lb, ub, rl, ru);
     for (;;) {
         int l = -1;

@@ -34,7 +34,7 @@ typedef double kqp_real;
 #define KQP_NOT_FINITE (-8)
 
 #define KQP_MEM_REALS(nv, nr) (2 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)))
-#define KQP_MEM_INTS(nv, nr) ((size_t)(nv) + ((size_t)(nv) + (nr)))
+#define KQP_MEM_INTS(nv, nr) (2 * (size_t)(nv) + ((size_t)(nv) + (nr)))
 
 typedef struct {
     int nv, nr;
@@ -44,6 +44,10 @@ typedef struct {
     const kqp_real *row_val;
     int max_iter;          /* iterations (additions + removals) per solve; 0: no solve at all */
     kqp_real tol;          /* violation tolerance (absolute, in the units of the rows) */
+    /* MPC structure for a shifted warm start (0: none): variables and rows per stage; after a solve
+     * of more than shift_after iterations the next starts from that solve's active set moved one
+     * stage earlier (the last stage keeping its own), instead of the set itself */
+    int stage_vars, stage_rows, shift_after;
     /* workspace */
     kqp_real *J, *R;       /* (nv, nv) each: J = L^-T Q, R upper triangular (k, k) */
     kqp_real *x, *d, *z, *r, *u, *tmp;
@@ -51,9 +55,10 @@ typedef struct {
     kqp_real *dummy;
     int *act;              /* (nv) active constraints: 2 * index + side (side 1: upper) */
     int *pos;              /* (nv + nr) position in act, or -1 */
+    int *list;             /* (nv) scratch */
     int nact;
     /* outcome of the last solve */
-    int status, iterations;
+    int status, iterations, iterations_prev;
 } kqp_t;
 
 /* Set up the solver on the caller's memory (KQP_MEM_REALS / KQP_MEM_INTS entries). */
