@@ -10,7 +10,8 @@ Cases (one run, same data, same folds, same scores):
 
 * ``select (reuse)``: :func:`koopmpc.selection.select`, sequential, and on a 2-process pool: one
   window Gram per piece serves every delay count, each fold is the total minus its sums, every
-  ridge value reuses them;
+  ridge value reuses them; its ``sums + fold subtraction + solves``, ``sums only`` and
+  ``scoring only`` parts (from the table's ``fit_s`` / ``score_s`` and ``info["sums_s"]``);
 * ``from scratch``: for every candidate and fold, ``fit_hdmd`` on that fold's training data and
   the same scoring (:func:`koopmpc.prediction.prediction_errors`); its ``fits only`` and
   ``scoring only`` parts are timed separately;
@@ -93,10 +94,15 @@ def run(quick: bool = False) -> list[dict]:
     same = choose(table, 0.01) == result.best["index"]
     base = {"benchmark": "selection", "samples": samples, "candidates": len(cands), "folds": N_FOLDS,
             "horizon": HORIZON}
+    reuse_fit = result.info["sums_s"] + sum(r["fit_s"] for r in result.table)
+    reuse_score = sum(r["score_s"] for r in result.table)
     for case, t, extra in (
         ("select (reuse, sequential)", t_reuse, {"max_score_diff": diff, "same_choice": same,
                                                  "chosen": result.best["description"]}),
-        ("select (reuse, 2 processes)", t_pool, {"same_choice": pooled.best == result.best}),
+        ("select: sums + fold subtraction + solves", reuse_fit, {}),
+        ("select: sums only", result.info["sums_s"], {}),
+        ("select: scoring only", reuse_score, {}),
+        ("select (reuse, 2 processes)", t_pool, {"same_choice": pooled.best["index"] == result.best["index"]}),
         ("from scratch: fit every fold + score", t_scratch, {"max_score_diff": diff, "same_choice": same}),
         ("from scratch: fits only", fit_s, {}),
         ("from scratch: scoring only", score_s, {}),

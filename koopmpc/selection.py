@@ -32,6 +32,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -164,26 +165,38 @@ class _ScoreTask:
 
 
 def _score_lifting(task: _ScoreTask) -> list[dict[str, Any]]:
-    """Fit every fold by subtraction, for every regularisation, and score it on the held-out part."""
+    """Fit every fold by subtraction, for every regularisation, and score it on the held-out part.
+
+    Each row also says where its time went: ``fit_s`` (the fold subtractions, shared by the
+    lifting's regularisations, count towards its first row, plus its solves) and ``score_s``.
+    """
     rows = []
+    t0 = time.perf_counter()
     fold_acc = []
     for sums in task.fold_sums:
         acc = copy.deepcopy(task.total)
         fold_acc.append(acc.subtract(sums) if sums is not None else acc)
+    fit_s = time.perf_counter() - t0
     for index, ridge, rcond in task.regularisations:
         parts: list[PredictionErrors] = []
-        ranks, status = [], "ok"
+        ranks, status, score_s = [], "ok", 0.0
         try:
             for acc, held in zip(fold_acc, task.held_out):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", NumericalWarning)
+                    t0 = time.perf_counter()
                     model = acc.solve(task.dt, ridge=ridge, rcond=rcond)
+                    t1 = time.perf_counter()
                     parts.append(prediction_errors(model, held, task.horizons, stride=task.stride,
                                                    output_range=task.output_range))
+                fit_s += t1 - t0
+                score_s += time.perf_counter() - t1
                 ranks.append(model.fit_info["rank"])
         except KoopmpcError as exc:
             status = f"failed: {exc}"
-        rows.append(_row(index, task, parts if status == "ok" else [], ranks, status))
+        row = _row(index, task, parts if status == "ok" else [], ranks, status)
+        rows.append({**row, "fit_s": fit_s, "score_s": score_s})
+        fit_s = 0.0
     return rows
 
 
@@ -223,7 +236,8 @@ class SelectionResult:
         ``n_lift``, ``ridge``, ``rcond``, ``score`` (``sqrt(mean_h nrmse_h^2)`` over horizons
         1..``horizon``, pooled over folds; lower is better), ``nrmse_at_horizon``,
         ``rmse_at_horizon`` (output units), ``nrmse_one_step``, ``fold_scores``, ``min_rank``,
-        ``status`` and ``chosen``.
+        ``status``, ``fit_s`` / ``score_s`` (seconds spent fitting its folds from the sums and
+        scoring them) and ``chosen``.
     best : dict
         The chosen candidate's row.
     candidates : list of Candidate
@@ -232,6 +246,9 @@ class SelectionResult:
         Horizon of the score, in samples.
     folds : int or None
         Number of cross-validation folds (None: scored on a given validation set).
+    info : dict
+        ``sums_s`` (wall seconds of the Gram sums of every piece), ``stride``, ``tolerance``,
+        numbers of pieces and liftings, held-out samples per fold.
     """
 
     model: KoopmanModel
@@ -426,7 +443,9 @@ def select(
     if not isinstance(ex, Executor) and not callable(getattr(ex, "map", None)):
         raise KoopmpcError(f"executor must be None, an executor kind or an Executor, got {type(executor).__name__}")
     try:
+        t0 = time.perf_counter()
         sums = dict(zip(sum_keys, ex.map(_piece_sums, sum_tasks, desc="selection: Gram sums")))
+        sums_s = time.perf_counter() - t0
         rows: dict[int, dict[str, Any]] = {}
         items = list(liftings.items())
         for start in range(0, len(items), LIFTINGS_PER_BATCH):
@@ -457,15 +476,15 @@ def select(
             "rcond": c.rcond, "score": r["score"], "nrmse_at_horizon": r["nrmse_at_horizon"],
             "rmse_at_horizon": r["rmse_at_horizon"], "nrmse_one_step": r["nrmse_one_step"],
             "fold_scores": r["fold_scores"], "min_rank": r["min_rank"], "n_regressors": r["n_regressors"],
-            "status": r["status"], "chosen": False,
+            "status": r["status"], "fit_s": r["fit_s"], "score_s": r["score_s"], "chosen": False,
         })
     chosen = choose(table, float(tolerance))
     table[chosen]["chosen"] = True
     model = cands[chosen].fit(data)
     model.fit_info["selection"] = {"description": table[chosen]["description"], "score": table[chosen]["score"],
                                    "horizon": horizon, "candidates": len(cands)}
-    info = {"stride": stride, "tolerance": float(tolerance), "pieces": len(pieces), "liftings": len(liftings),
-            "held_out_samples": [d.n_samples for d in held_out]}
+    info = {"sums_s": sums_s, "stride": stride, "tolerance": float(tolerance), "pieces": len(pieces),
+            "liftings": len(liftings), "held_out_samples": [d.n_samples for d in held_out]}
     return SelectionResult(model, table, table[chosen], cands, horizon, None if validation is not None else folds,
                            info)
 

@@ -119,7 +119,7 @@ def test_process_executor_gives_the_same_table():
     seq = select(data, cands, horizon=6, folds=3, progress=False)
     par = select(data, cands, horizon=6, folds=3, executor="process", progress=False)
     assert [r["score"] for r in par.table] == [r["score"] for r in seq.table]
-    assert par.best == seq.best
+    assert par.best["index"] == seq.best["index"]
 
 
 def test_choose_prefers_the_smallest_model_within_tolerance():
