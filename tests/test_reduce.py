@@ -221,3 +221,41 @@ def test_bad_method_arguments_raise(delay_system):
         reduce(model, 3, method="pod")
     with pytest.raises(KoopmpcError, match="steady_state"):
         reduce(model, 3, data, steady_state=True)
+
+
+class _Ctx:
+    """The parts of the reproduction context the trade-off step reads."""
+
+    def __init__(self, out, shared):
+        from types import SimpleNamespace
+
+        self.out, self.shared, self.summary, self.figures = out, shared, {}, {}
+        self.config = SimpleNamespace(mode_counts=(16, 7))
+
+    def figure(self, key, path):
+        self.figures[key] = path.name
+        return path.name
+
+
+def test_tradeoff_step_with_and_without_the_closed_loop(tmp_path):
+    from koopmpc.experiments.reduction_study import run_tradeoff
+
+    shared = {"reduction": {"one_step_rmse_mm": {"full": 0.2, "16": 17.0, "7": 17.0, "balanced16": 0.6,
+                                                 "balanced7": 1.7},
+                            "n_lift": {"full": 495, "16": 16, "7": 7, "balanced16": 16, "balanced7": 7}}}
+    without = run_tradeoff(_Ctx(tmp_path, shared))  # a run with the closed loop off
+    rows = {r["key"]: r for r in without["summary"]}
+    assert (tmp_path / "reduction_tradeoff.png").is_file()
+    assert rows["balanced16"]["one_step_mm"] == 0.6 and rows["16"]["method"] == "modes (paper)"
+    assert all(r["closed_loop_mm"] is None for r in rows.values())
+    assert "closed loop did not run" in without["report"]
+    assert "not reproduced" in without["report"] and "**reproduced**" in without["report"]
+    shared["closed_loop_by_model"] = {
+        "full": {"n_lift": 495, "steady_state_mm": {"static": 1.0, "transient": 3.0}, "rms_mm": 4.0,
+                 "step_us": 800.0},
+        "balanced16": {"n_lift": 16, "steady_state_mm": 0.5, "rms_mm": 4.5, "step_us": 300.0}}
+    with_cl = run_tradeoff(_Ctx(tmp_path, shared))
+    rows = {r["key"]: r for r in with_cl["summary"]}
+    assert rows["full"]["closed_loop_mm"] == 2.0  # the mean over the poses
+    assert rows["balanced16"]["step_us"] == 300.0 and rows["7"]["closed_loop_mm"] is None
+    assert "closed loop did not run" not in with_cl["report"]
