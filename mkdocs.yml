@@ -15,6 +15,7 @@ nav:
   - Files and safety: files.md
   - Reproduction results: reproduction.md
   - Closed-loop control: closed_loop.md
+  - Running on the robot's computer: embedded.md
   - Benchmarks: benchmarks.md
   - API reference:
       - Data and observables: api/data.md
