@@ -8,6 +8,7 @@ nav:
   - Installation: installation.md
   - Tutorial (the paper, step by step): tutorial.md
   - Theory in brief: theory.md
+  - Model reduction: reduction.md
   - Architecture: architecture.md
   - The simulated arm: plant.md
   - Your own robot's data: own-data.md
