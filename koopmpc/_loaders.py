@@ -43,6 +43,7 @@ def read_npz(path: str | Path, kind: str) -> dict[str, np.ndarray]:
         raise ModelFileError(f"{where(path)} does not exist or is not a file (expected a {kind} file)")
     if path.stat().st_size > MAX_NPZ_BYTES:
         raise ModelFileError(f"{where(path)} is larger than any {kind} file ({path.stat().st_size} bytes)")
+    _check_declared_size(path, kind)
     try:
         npz = np.load(path, allow_pickle=False)
         if not isinstance(npz, np.lib.npyio.NpzFile):
@@ -66,6 +67,25 @@ def read_npz(path: str | Path, kind: str) -> dict[str, np.ndarray]:
         raise ModelFileError(
             f"{where(path)} is not a readable {kind} file ({type(exc).__name__}: corrupt or truncated)"
         ) from exc
+
+
+def _check_declared_size(path: Path, kind: str) -> None:
+    """Refuse an archive whose entries would not fit in memory once decompressed (a zip bomb)."""
+    import zipfile
+
+    from koopmpc._memory import MEMORY_FRACTION, available_bytes, format_bytes
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            total = sum(info.file_size for info in archive.infolist())
+    except Exception:  # not a zip archive (np.load reports it) or a damaged directory
+        return
+    avail = available_bytes()
+    if avail is not None and total > MEMORY_FRACTION * avail:
+        raise ModelFileError(
+            f"{where(path)} declares {format_bytes(total)} of content, more than the memory available "
+            f"({format_bytes(avail)}); it is not a {kind} file this machine can read"
+        )
 
 
 def field(files: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:

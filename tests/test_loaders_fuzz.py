@@ -218,3 +218,14 @@ def test_mat_empty_text_and_complex_fields(tmp_path, variables, words):
     scipy.io.savemat(tmp_path / "r.mat", variables)
     with pytest.raises(ModelFileError, match=words):
         Dataset.from_mat(tmp_path / "r.mat")
+
+
+def test_archive_larger_than_memory_once_decompressed_is_refused(tmp_path, monkeypatch):
+    import koopmpc._memory
+
+    bomb = tmp_path / "bomb.npz"
+    np.savez_compressed(bomb, y_0=np.zeros(2**20))  # 8 MiB of zeros in a few KiB
+    assert bomb.stat().st_size < 2**15
+    monkeypatch.setattr(koopmpc._memory, "available_bytes", lambda: 2**20)  # a machine with 1 MiB free
+    with pytest.raises(ModelFileError, match="declares 8 MiB of content, more than the memory available"):
+        Dataset.load(bomb)
