@@ -237,8 +237,10 @@ class KoopmanModel:
         Raises
         ------
         ModelFileError
-            Missing file, not a koopmpc model, other format version, or checksum mismatch
-            (the file was altered).
+            Missing, truncated or unreadable file, not a koopmpc model, other format version,
+            checksum mismatch (the file was damaged or altered), or a field of the wrong type,
+            shape or value (the message names the file and the field). The checksum is unkeyed,
+            so every field is checked even when it matches (see ``docs/files.md``).
         """
         path = Path(path)
         files = read_npz(path, "koopmpc model")
