@@ -378,6 +378,12 @@ class Dataset:
         Returns
         -------
         Dataset
+
+        Raises
+        ------
+        ModelFileError
+            If the file is missing, not UTF-8, not valid CSV, lacks a column or names one twice,
+            or a cell is not a number (the message names the file, the column and the row).
         """
         path = Path(path)
         if not output_columns or not input_columns:
@@ -440,7 +446,8 @@ class Dataset:
         * ``y`` and ``u`` as cell arrays of equal length: one episode per cell;
         * a struct array named ``episodes_key`` with fields ``y_key`` and ``u_key``.
 
-        ``dt`` is read from the variable ``dt_key`` unless given.
+        ``dt`` is read from the variable ``dt_key`` unless given. A damaged file, a missing
+        variable, or an empty, text or complex one raises :class:`ModelFileError` naming it.
         """
         import scipy.io
 
