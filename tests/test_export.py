@@ -133,6 +133,20 @@ def test_forced_solver_failure_gives_the_same_fallback(linear):
     assert np.all(u_c >= [-1.0, -0.5]) and np.all(u_c <= [1.0, 0.8])
 
 
+def test_valve_play_compensation_and_a_new_export_into_the_same_folder(tmp_path):
+    """The controller's play inverse in C; re-exporting into a folder loads the new library."""
+    import inspect
+
+    if "valve_play" not in inspect.signature(KoopmanController).parameters:
+        pytest.skip("KoopmanController has no valve_play option")
+    A0, B0, model = _linear_system()
+    for play in (0.0, 0.05):
+        kwargs = {"valve_play": play, "play_deadband": 0.01} if play else {}
+        lib = load_c(export_c(_linear_controller(model, **kwargs), tmp_path / "same"))
+        (u_py, _), (u_c, _) = _linear_run(A0, B0, [_linear_controller(model, **kwargs), lib], steps=80)
+        assert np.abs(u_c - u_py).max() < TOL
+
+
 def test_library_builds_as_strict_c99_with_make_and_runs_its_example(linear):
     _, _, _, out, _ = linear
     cc = find_compiler()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import hashlib
 import json
 import re
 import time
@@ -106,7 +107,10 @@ class CController:
         self._real = ctypes.c_float if float_build else ctypes.c_double
         self._dtype = np.float32 if float_build else np.float64
         src = [self.out_dir / f for f in ("kmpc.c", "kqp.c", "kmpc_data.c", "kmpc_bench.c")]
-        lib_path = self.out_dir / "build" / ("libkmpc_float" if float_build else "libkmpc")
+        # one file per source version: a process cannot load two libraries from one path (dlopen caches it)
+        parts = [*src, *(self.out_dir / f for f in ("kmpc.h", "kqp.h", "kmpc_data.h"))]
+        digest = hashlib.sha256(b"".join(p.read_bytes() for p in parts) + " ".join(cflags).encode()).hexdigest()[:12]
+        lib_path = self.out_dir / "build" / f"libkmpc{'_float' if float_build else ''}-{digest}"
         self._lib = ctypes.CDLL(str(build_shared(src, lib_path, defines=("KOOPMPC_FLOAT",) if float_build else (),
                                                  cflags=cflags)))
         lib, ptr = self._lib, ctypes.c_void_p

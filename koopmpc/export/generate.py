@@ -113,6 +113,8 @@ def controller_data(controller: Any) -> dict[str, Any]:
         raise KoopmpcError("inconsistent fixed u_ref")
 
     lift = _lift_structure(model)
+    play = float(getattr(controller, "valve_play", 0.0) or 0.0)
+    deadband = float(getattr(controller, "play_deadband", 0.0) or 0.0)
     A, B, C = (np.asarray(model.A, float), np.asarray(model.B, float), np.asarray(model.C, float))
     n, mb, p = A.shape[0], B.shape[1], C.shape[0]
     F, G, H = np.asarray(est._F), np.asarray(est._G), np.asarray(est._H)
@@ -160,6 +162,7 @@ def controller_data(controller: Any) -> dict[str, Any]:
         "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
         "NCOPY": int(copy_dst.size), "NHCOLS": int(h_cols.size), "NFCOLS": int(f_cols.size),
         "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc),
+        "PLAY": int(play > 0),
     }  # fmt: skip
     real, integer = "kqp_real", "int"
     arrays: dict[str, tuple[str, np.ndarray]] = {
@@ -183,7 +186,8 @@ def controller_data(controller: Any) -> dict[str, Any]:
     for name, (_, arr) in arrays.items():
         if not np.all(np.isfinite(arr)):
             raise KoopmpcError(f"the controller's {name} holds non-finite values; it cannot be exported")
-    return {"sizes": sizes, "arrays": arrays}
+    reals = {"PLAY_WIDTH": play, "PLAY_DEADBAND": deadband}
+    return {"sizes": sizes, "arrays": arrays, "reals": reals}
 
 
 def _c_array(ctype: str, name: str, arr: np.ndarray) -> str:
@@ -212,6 +216,7 @@ def write_library(controller: Any, out_dir: str | Path) -> tuple[Path, str]:
         "#ifndef KMPC_DATA_H", "#define KMPC_DATA_H", "", '#include <stddef.h>', '#include "kqp.h"', "",
     ]  # fmt: skip
     header += [f"#define KMPC_{k} {v}" for k, v in sizes.items()]
+    header += [f"#define KMPC_{k} ({float(v)!r})" for k, v in data["reals"].items()]
     header.append("")
     for name, (ctype, arr) in arrays.items():
         header.append(f"extern const {ctype} kmpc_{name}[{max(1, np.asarray(arr).size)}];")

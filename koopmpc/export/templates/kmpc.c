@@ -235,6 +235,8 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
             for (j = 0; j < KMPC_P; ++j) c->x[KMPC_N + j] -= kmpc_H_dense[(size_t)k * KMPC_P + j] * c->x[kmpc_H_cols[k]];
 #endif
     memcpy(c->u_prev, u_held, sizeof(c->u_prev));
+    memcpy(c->cmd, u_held, sizeof(c->cmd));
+    memcpy(c->e_prev, u_held, sizeof(c->e_prev));
     c->has_u_prev = 1;
     c->has_x_prev = 0;
     c->has_plan = 0;
@@ -322,7 +324,8 @@ int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *
             if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
             return c->status.code = KMPC_ERR_ARGUMENT;
         }
-    /* 1. filter: predict with the command held since the last sample, correct with y */
+    /* 1. filter: predict with the command held since the last sample (with valve play: the duty the
+     * valves hold, which is also the MPC's previous input), correct with y */
     {
         model_input(c->u_prev, um);
         filter_predict(c, um);
@@ -339,5 +342,26 @@ int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *
     for (j = 0; j < KMPC_P; ++j) yt[j] -= c->x[KMPC_N + j];
 #endif
     code = mpc_solve(c, c->x, yt, u_out);
+#if KMPC_PLAY
+    /* play inverse: the valve follows the command only beyond +-play, so ask for v +- play in the
+     * direction the effective duty e (= u_prev) must move, hold the command inside the band */
+    for (j = 0; j < KMPC_M; ++j) {
+        kmpc_real v = u_out[j], e = c->e_prev[j], u;
+        if (v > e + (kmpc_real)KMPC_PLAY_DEADBAND)
+            u = v + (kmpc_real)KMPC_PLAY_WIDTH;
+        else if (v < e - (kmpc_real)KMPC_PLAY_DEADBAND)
+            u = v - (kmpc_real)KMPC_PLAY_WIDTH;
+        else
+            u = c->cmd[j];
+        if (u > kmpc_upper[j]) u = kmpc_upper[j];
+        if (u < kmpc_lower[j]) u = kmpc_lower[j];
+        if (e < u - (kmpc_real)KMPC_PLAY_WIDTH) e = u - (kmpc_real)KMPC_PLAY_WIDTH;
+        if (e > u + (kmpc_real)KMPC_PLAY_WIDTH) e = u + (kmpc_real)KMPC_PLAY_WIDTH;
+        c->cmd[j] = u;
+        c->e_prev[j] = e;
+        c->u_prev[j] = e;
+        u_out[j] = u;
+    }
+#endif
     return c->status.code = code;
 }

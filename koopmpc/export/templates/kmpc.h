@@ -50,7 +50,8 @@ typedef struct {
     kmpc_real x[KMPC_NA];        /* filter state [z; d] */
     kmpc_real xn[KMPC_NA];
     kmpc_real dense[KMPC_NDENSE > 0 ? KMPC_NDENSE : 1];
-    kmpc_real u_prev[KMPC_M];    /* command applied last */
+    kmpc_real u_prev[KMPC_M];    /* the MPC's previous input: the command applied last (with valve play: the duty held) */
+    kmpc_real cmd[KMPC_M], e_prev[KMPC_M]; /* valve play: the command sent and the duty the valves hold */
     int has_u_prev, started, has_x_prev, has_plan, plan_age;
     kmpc_real plan[KMPC_NV];
     kmpc_real lb[KMPC_NV], ub[KMPC_NV];
