@@ -259,3 +259,35 @@ def test_tradeoff_step_with_and_without_the_closed_loop(tmp_path):
     assert rows["full"]["closed_loop_mm"] == 2.0  # the mean over the poses
     assert rows["balanced16"]["step_us"] == 300.0 and rows["7"]["closed_loop_mm"] is None
     assert "closed loop did not run" not in with_cl["report"]
+
+
+def test_pod_with_steady_states_keeps_the_steady_state_gain():
+    """An affine system reduced to 3 of its 5 lifted states by POD with steady_state=True holds every steady
+    state of the full model exactly (one-sided interpolation at z = 1), plain POD does not."""
+    rng = np.random.default_rng(6)
+    A = stable_matrix(rng, 4, 0.9)
+    B, c = rng.normal(size=(4, 1)), rng.normal(size=4)
+    u = rng.normal(size=(400, 1))
+    x = np.zeros((400, 4))
+    for t in range(399):
+        x[t + 1] = A @ x[t] + B @ u[t] + c
+    model = fit_hdmd(Dataset(x, u, DT), Identity(), affine=True)
+    data = Dataset(x, u, DT)
+
+    def steady_output(m, u0):
+        # the constant state is the first (pod) or last (full) coordinate; solve with it pinned to 1
+        Am, Bm = np.asarray(m.A), np.asarray(m.B)
+        k = 0 if isinstance(m.observables, Projected) else m.n_lift - 1
+        rest = np.delete(np.arange(m.n_lift), k)
+        w = np.linalg.solve(np.eye(rest.size) - Am[np.ix_(rest, rest)], Am[rest, k] + Bm[rest] @ u0)
+        z = np.zeros(m.n_lift)
+        z[k], z[rest] = 1.0, w
+        return np.asarray(m.C) @ z
+
+    kept = reduce(model, 3, data, method="pod", steady_state=True)
+    plain = reduce(model, 3, data, method="pod")
+    assert kept.fit_info["steady_state"] and not plain.fit_info["steady_state"]
+    for u0 in (np.array([-1.0]), np.array([0.3]), np.array([2.0])):
+        full_y = steady_output(model, u0)
+        np.testing.assert_allclose(steady_output(kept, u0), full_y, atol=1e-9 * np.abs(full_y).max())
+    assert np.abs(steady_output(plain, np.array([2.0])) - steady_output(model, np.array([2.0]))).max() > 1e-6
