@@ -147,6 +147,27 @@ def test_valve_play_compensation_and_a_new_export_into_the_same_folder(tmp_path)
         assert np.abs(u_c - u_py).max() < TOL
 
 
+def test_reference_preview_along_the_horizon(tmp_path):
+    """A moving target, as a trajectory of the next rows and as a function of time (preview=True)."""
+    A0, B0, model = _linear_system()
+    py = _linear_controller(model)
+    lib = load_c(export_c(py, tmp_path, preview=True))
+    rng = np.random.default_rng(2)
+    x = np.zeros(3)
+    for c in (py, lib):
+        c.reset(x[None, :], u_held=[0.0, 0.0])
+
+    def ref(t):
+        return np.array([np.sin(t), 0.5 * np.cos(0.5 * t), 0.02 * t])
+
+    for k in range(60):
+        y = x + 0.05 * rng.standard_normal(3)
+        target = ref if k % 2 else np.array([ref((k + 1 + j) * model.dt) for j in range(5)])  # padded to N
+        u_py, u_c = py.step(y, target), lib.step(y, target)
+        np.testing.assert_allclose(u_c, u_py, atol=TOL)
+        x = A0 @ x + B0 @ u_py
+
+
 def test_library_builds_as_strict_c99_with_make_and_runs_its_example(linear):
     _, _, _, out, _ = linear
     cc = find_compiler()
@@ -276,7 +297,9 @@ def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, recor
         py = KoopmanController(model, arm["verify"], **options)
         py_kqp = KoopmanController(model, arm["verify"], solver="kqp", solver_options={"stage_vars": 3}, **options)
     out = export_c(py, arm["tmp"] / which)
-    libs = {"double": load_c(out), "float": load_c(out, float_build=True)}
+    libs = {"double": load_c(out)}
+    if which == "full":  # the float build's error, reported once (its build costs seconds)
+        libs["float"] = load_c(out, float_build=True)
     y_ref = arm["rest"] + np.tile([15.0, 0.0, -5.0], 15)
     res = run_controller(HelicalArm(seed=4, dropout=0.1), py, y_ref, 300, warmup_steps=5)
     assert np.isnan(res.y).mean() > 0.05  # markers were lost
@@ -292,7 +315,8 @@ def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, recor
     assert np.abs(U["double"] - U["kqp"]).max() < TOL
     assert np.abs(U["double"] - res.u).max() < TOL
     assert np.all(U["double"] >= im.lower) and np.all(U["double"] <= im.upper)  # exactly, in double
-    float_error = float(np.abs(U["float"] - res.u).max())
-    record_property(f"float_build_max_abs_du_{which}", float_error)
-    print(f"{which}: float build max |du| = {float_error:.2e}")
-    assert np.isfinite(float_error)
+    if "float" in U:
+        float_error = float(np.abs(U["float"] - res.u).max())
+        record_property(f"float_build_max_abs_du_{which}", float_error)
+        print(f"{which}: float build max |du| = {float_error:.2e}")
+        assert np.isfinite(float_error)

@@ -19,7 +19,7 @@ from koopmpc.export._build import CompilerNotFoundError, find_compiler
 __all__ = ["CompilerNotFoundError", "export_c", "find_compiler", "load_c"]
 
 
-def export_c(controller: Any, out_dir: str | Path) -> Path:
+def export_c(controller: Any, out_dir: str | Path, *, preview: bool = False) -> Path:
     """Write the C library of ``controller`` to ``out_dir``.
 
     Parameters
@@ -29,6 +29,10 @@ def export_c(controller: Any, out_dir: str | Path) -> Path:
         rate limits; a model lifted by ``Delays``/``Identity`` or a reduced model of one.
     out_dir : str or Path
         Created if missing; existing library files are overwritten.
+    preview : bool
+        Also export reference preview (``step`` with a target trajectory along the horizon,
+        ``kmpc_step_preview``): one more ``(N m, N p)`` matrix, 0.97 MB in double at the arm's
+        ``N = 30``, ``p = 45``.
 
     Returns
     -------
@@ -45,7 +49,7 @@ def export_c(controller: Any, out_dir: str | Path) -> Path:
     """
     from koopmpc.export.generate import write_library
 
-    out, desc = write_library(controller, out_dir)
+    out, desc = write_library(controller, out_dir, preview=preview)
     model, im = controller.model, controller.input_map
     meta = {
         "format": "koopmpc.export", "version": 1, "description": desc,

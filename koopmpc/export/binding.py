@@ -118,6 +118,7 @@ class CController:
         lib.kmpc_init.argtypes = [ptr]
         lib.kmpc_reset.argtypes = [ptr, ptr, ctypes.c_int, ptr, ctypes.c_int, ptr]
         lib.kmpc_step.argtypes = [ptr, ptr, ptr, ptr]
+        lib.kmpc_step_preview.argtypes = [ptr, ptr, ptr, ptr]
         lib.kmpc_set_max_iter.argtypes = [ptr, ctypes.c_int]
         lib.kmpc_set_max_iter.restype = None
         lib.kmpc_state.argtypes = [ptr]
@@ -138,6 +139,7 @@ class CController:
         self._u = np.zeros(self._m, dtype=self._dtype)
         self._state = np.ctypeslib.as_array((self._real * s["NA"]).from_address(lib.kmpc_state(self._c)))
         self._started = False
+        self._k = 0
 
     def _vec(self, value: Any, shape: tuple[int, ...], name: str, allow_nan: bool = False) -> np.ndarray:
         arr = as_array(value, name, ndim=len(shape), allow_nan=allow_nan)
@@ -167,30 +169,47 @@ class CController:
             raise KoopmpcError(f"kmpc_reset returned {code} ({CODES.get(code, '?')}): u_held must lie within the "
                                f"bounds [{self.input_map.lower}, {self.input_map.upper}] and u_history be finite")
         self._started = True
+        self._k = 0
         self.status = None
 
     def set_max_iter(self, max_iter: int) -> None:
         """QP iteration budget per step (0: every solve fails, the fallback is used)."""
         self._lib.kmpc_set_max_iter(self._c, int(max_iter))
 
-    def _target(self, y_ref: Any) -> np.ndarray:
-        arr = np.asarray(y_ref, dtype=float)
-        if arr.ndim == 2 and arr.shape[1] == self._p and arr.shape[0] and np.all(arr == arr[:1]):
-            arr = arr[0]  # a trajectory that stays put: the constant target
-        if arr.ndim != 1:
-            raise KoopmpcError(f"y_ref must have shape ({self._p},) for the exported controller (no reference "
-                               f"preview), got {arr.shape}")
-        return self._vec(arr, (self._p,), "y_ref")
+    def _target(self, y_ref: Any) -> tuple[np.ndarray, bool]:
+        """``(target, preview)``: a constant ``(p,)`` target, or ``(N, p)`` rows along the horizon."""
+        N, p = self.horizon, self._p
+        if callable(y_ref):
+            t = (self._k + np.arange(1, N + 1)) * self.dt
+            arr = np.array([as_array(y_ref(float(tj)), f"y_ref({tj:g})", ndim=1) for tj in t])
+        else:
+            arr = np.asarray(y_ref, dtype=float)
+        if arr.ndim == 2:
+            if arr.shape[1] != p or arr.shape[0] == 0:
+                raise KoopmpcError(f"y_ref must have shape ({p},), (k, {p}) or be callable, got {arr.shape}")
+            arr = arr[:N] if arr.shape[0] >= N else np.vstack([arr, np.tile(arr[-1:], (N - arr.shape[0], 1))])
+            if np.all(arr == arr[:1]):
+                arr = arr[0]  # a trajectory that stays put: the constant target (the same q)
+            elif not self.sizes.get("PREVIEW", 0):
+                raise KoopmpcError("this library was exported without reference preview: export it with "
+                                   "export_c(..., preview=True), or pass one target row per step "
+                                   "(koopmpc.loop.run_controller(..., preview=False))")
+            else:
+                return np.ascontiguousarray(as_array(arr, "y_ref"), dtype=self._dtype), True
+        return self._vec(arr, (p,), "y_ref"), False
 
     def step(self, y: Any, y_ref: Any) -> np.ndarray:
-        """As :meth:`koopmpc.control.KoopmanController.step` (constant targets ``y_ref (p,)``)."""
+        """As :meth:`koopmpc.control.KoopmanController.step`: ``y_ref`` constant ``(p,)``, or with a
+        library exported with ``preview=True`` a trajectory ``(k, p)`` or a callable of time."""
         if not self._started:
             raise KoopmpcError("the controller has no history yet: call reset(y_history, u_history) first")
         yy = self._vec(y, (self._p,), "y", allow_nan=True)
-        ref = self._target(y_ref)
+        self._k += 1
+        ref, preview = self._target(y_ref)
         u = np.empty(self._m, dtype=self._dtype)
+        fn = self._lib.kmpc_step_preview if preview else self._lib.kmpc_step
         t0 = time.perf_counter()
-        code = self._lib.kmpc_step(self._c, yy.ctypes.data, ref.ctypes.data, u.ctypes.data)
+        code = fn(self._c, yy.ctypes.data, ref.ctypes.data, u.ctypes.data)
         elapsed = time.perf_counter() - t0
         raw = self._raw_status()
         if code < 0:

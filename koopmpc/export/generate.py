@@ -73,7 +73,7 @@ def _shift_after(mpc: Any) -> int:
     return SHIFT_AFTER
 
 
-def controller_data(controller: Any) -> dict[str, Any]:
+def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]:
     """Everything the C library needs from ``controller`` (sizes and arrays), checked.
 
     Parameters
@@ -162,7 +162,7 @@ def controller_data(controller: Any) -> dict[str, Any]:
         "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
         "NCOPY": int(copy_dst.size), "NHCOLS": int(h_cols.size), "NFCOLS": int(f_cols.size),
         "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc),
-        "PLAY": int(play > 0),
+        "PLAY": int(play > 0), "PREVIEW": int(bool(preview)),
     }  # fmt: skip
     real, integer = "kqp_real", "int"
     arrays: dict[str, tuple[str, np.ndarray]] = {
@@ -186,6 +186,8 @@ def controller_data(controller: Any) -> dict[str, Any]:
     for name, (_, arr) in arrays.items():
         if not np.all(np.isfinite(arr)):
             raise KoopmpcError(f"the controller's {name} holds non-finite values; it cannot be exported")
+    if preview:
+        arrays["qp0_WY"] = (real, (-sla.cho_solve(cho, np.asarray(qp.q_Y, float))).T)
     reals = {"PLAY_WIDTH": play, "PLAY_DEADBAND": deadband}
     return {"sizes": sizes, "arrays": arrays, "reals": reals}
 
@@ -199,12 +201,12 @@ def _c_array(ctype: str, name: str, arr: np.ndarray) -> str:
     return f"const {ctype} kmpc_{name}[{flat.size}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
 
 
-def write_library(controller: Any, out_dir: str | Path) -> tuple[Path, str]:
+def write_library(controller: Any, out_dir: str | Path, *, preview: bool = False) -> tuple[Path, str]:
     """Write the C library of ``controller`` to ``out_dir`` (created); returns the folder and a description.
 
     See :func:`koopmpc.export.export_c`.
     """
-    data = controller_data(controller)
+    data = controller_data(controller, preview=preview)
     s = data["sizes"]
     description = f"n = {s['N']}, p = {s['P']}, horizon {s['HOR']}, {s['M']} commands"
     out = Path(out_dir)

@@ -248,7 +248,9 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
 }
 
 /* ------------------------------------------------------------------ MPC */
-static int mpc_solve(kmpc_t *c, const kmpc_real *z, const kmpc_real *y_t, kmpc_real *u_out)
+/* y_t: the tracked output (KMPC_P); Yt: with reference preview the tracked outputs along the horizon
+ * (KMPC_HOR rows), else NULL */
+static int mpc_solve(kmpc_t *c, const kmpc_real *z, const kmpc_real *y_t, const kmpc_real *Yt, kmpc_real *u_out)
 {
     int q = c->has_u_prev ? 0 : KMPC_NQP - 1, i, j, st, fallback = KMPC_OK;
     const kmpc_real *W = kmpc_qp_W[q];
@@ -260,6 +262,12 @@ static int mpc_solve(kmpc_t *c, const kmpc_real *z, const kmpc_real *y_t, kmpc_r
     memcpy(c->theta + KMPC_N, y_t, sizeof(kmpc_real) * KMPC_P);
     for (j = 0; j < KMPC_M; ++j) c->theta[KMPC_N + KMPC_P + j] = c->has_u_prev ? c->u_prev[j] : 0;
     memcpy(c->xunc, kmpc_qp_w0[q], sizeof(kmpc_real) * KMPC_NV);
+#if KMPC_PREVIEW
+    if (Yt) { /* -H^-1 q_Y Y_t replaces the constant target's column block */
+        for (j = 0; j < KMPC_P; ++j) c->theta[KMPC_N + j] = 0;
+        gemv_cols(kmpc_qp0_WY, KMPC_NV, KMPC_HOR * KMPC_P, Yt, c->xunc);
+    }
+#endif
     gemv_cols(W, KMPC_NV, nth, c->theta, c->xunc);
     for (i = 0; i < KMPC_HOR; ++i)
         for (j = 0; j < KMPC_M; ++j) {
@@ -285,10 +293,14 @@ static int mpc_solve(kmpc_t *c, const kmpc_real *z, const kmpc_real *y_t, kmpc_r
             memmove(U, U + KMPC_M, sizeof(kmpc_real) * (KMPC_NV - KMPC_M));
             fallback = KMPC_FALLBACK_SHIFTED;
         } else {
-            for (j = 0; j < KMPC_M; ++j) {
-                kmpc_real t = kmpc_u_ref0[j];
-                for (i = 0; i < KMPC_P; ++i) t += kmpc_K_u[j * KMPC_P + i] * y_t[i];
-                for (i = 0; i < KMPC_HOR; ++i) U[i * KMPC_M + j] = t;
+            int k;
+            for (k = 0; k < KMPC_HOR; ++k) { /* the steady-state input of each stage's target */
+                const kmpc_real *yk = Yt ? Yt + (size_t)k * KMPC_P : y_t;
+                for (j = 0; j < KMPC_M; ++j) {
+                    kmpc_real t = kmpc_u_ref0[j];
+                    for (i = 0; i < KMPC_P; ++i) t += kmpc_K_u[j * KMPC_P + i] * yk[i];
+                    U[k * KMPC_M + j] = t;
+                }
             }
             fallback = KMPC_FALLBACK_REFERENCE;
         }
@@ -314,12 +326,14 @@ static int mpc_solve(kmpc_t *c, const kmpc_real *z, const kmpc_real *y_t, kmpc_r
     return fallback;
 }
 
-int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *u_out)
+static int step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, const kmpc_real *Y_ref, kmpc_real *u_out)
 {
-    int j, code;
+    int j, code, rows = Y_ref ? KMPC_HOR * KMPC_P : KMPC_P;
+    const kmpc_real *Yt = NULL;
     kmpc_real um[KMPC_MB], yt[KMPC_P];
     if (!c->started) return c->status.code = KMPC_ERR_NOT_RESET;
-    for (j = 0; j < KMPC_P; ++j)
+    if (Y_ref) y_ref = Y_ref;
+    for (j = 0; j < rows; ++j)
         if (!kmpc_finite(y_ref[j])) {
             if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
             return c->status.code = KMPC_ERR_ARGUMENT;
@@ -341,7 +355,17 @@ int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *
 #if KMPC_DIST == 1
     for (j = 0; j < KMPC_P; ++j) yt[j] -= c->x[KMPC_N + j];
 #endif
-    code = mpc_solve(c, c->x, yt, u_out);
+#if KMPC_PREVIEW
+    if (Y_ref) {
+        int k;
+        for (k = 0; k < KMPC_HOR; ++k)
+            for (j = 0; j < KMPC_P; ++j)
+                c->Yt[k * KMPC_P + j] = Y_ref[k * KMPC_P + j] - (KMPC_DIST == 1 ? c->x[KMPC_N + j] : 0);
+        Yt = c->Yt;
+        for (j = 0; j < KMPC_P; ++j) yt[j] = Yt[j];
+    }
+#endif
+    code = mpc_solve(c, c->x, yt, Yt, u_out);
 #if KMPC_PLAY
     /* play inverse: the valve follows the command only beyond +-play, so ask for v +- play in the
      * direction the effective duty e (= u_prev) must move, hold the command inside the band */
@@ -364,4 +388,21 @@ int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *
     }
 #endif
     return c->status.code = code;
+}
+
+int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *u_out)
+{
+    return step(c, y, y_ref, NULL, u_out);
+}
+
+int kmpc_step_preview(kmpc_t *c, const kmpc_real *y, const kmpc_real *Y_ref, kmpc_real *u_out)
+{
+#if KMPC_PREVIEW
+    return step(c, y, NULL, Y_ref, u_out);
+#else
+    (void)y;
+    (void)Y_ref;
+    (void)u_out;
+    return c->status.code = KMPC_ERR_ARGUMENT;
+#endif
 }

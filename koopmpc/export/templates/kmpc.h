@@ -57,6 +57,7 @@ typedef struct {
     kmpc_real lb[KMPC_NV], ub[KMPC_NV];
     kmpc_real xunc[KMPC_NV];
     kmpc_real theta[KMPC_N + KMPC_P + KMPC_M];
+    kmpc_real Yt[KMPC_PREVIEW ? KMPC_HOR * KMPC_P : 1];
     kmpc_real e[KMPC_P], w[KMPC_P], Ls[KMPC_P * KMPC_P];
     int seen[KMPC_P];
     kmpc_real base[KMPC_NBASE];
@@ -81,6 +82,9 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
 /* One sample: the new measurement y (KMPC_P, NaN = lost) and the reference y_ref (KMPC_P);
  * writes the next command u_out (KMPC_M), always within its bounds and rate limits. */
 int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *u_out);
+/* The same with reference preview: Y_ref (KMPC_HOR rows of KMPC_P), row k the target k + 1 samples
+ * after y (exported with preview=True; otherwise returns KMPC_ERR_ARGUMENT). */
+int kmpc_step_preview(kmpc_t *c, const kmpc_real *y, const kmpc_real *Y_ref, kmpc_real *u_out);
 /* Plant signals (KMPC_NPLANT) of the commands u (KMPC_M), e.g. inlets u then exhausts 1 - u. */
 void kmpc_plant_inputs(const kmpc_real *u, kmpc_real *plant);
 /* Iteration budget of the QP solver per step (0: every solve fails, for testing the fallback). */
