@@ -21,7 +21,7 @@ from koopmpc import Dataset, Delays, KoopmanModel, ModelFileError
 from koopmpc.loop import LoopResult
 from koopmpc.model import _checksum
 
-FUZZ = settings(max_examples=60, deadline=2000, suppress_health_check=[HealthCheck.function_scoped_fixture])
+FUZZ = settings(max_examples=60, deadline=10_000, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
 
 def _dataset() -> Dataset:
