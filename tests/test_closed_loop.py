@@ -1,4 +1,4 @@
-"""Closed-loop MPC + lifted Kalman filter (koopmpc.experiments.closed_loop).
+"""Closed-loop runs of the KoopmanController (koopmpc.experiments.closed_loop).
 
 Against known truth: exact linear plants (the model is the plant up to an output bias), where
 offset-free closed loop must reach the target exactly and open loop must keep the bias; the
@@ -14,22 +14,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from koopmpc.control import LQR, MPC, InputMap
+from koopmpc.control import LQR, InputMap, KoopmanController
 from koopmpc.data import Dataset
-from koopmpc.errors import KoopmpcError
-from koopmpc.experiments.closed_loop import (
-    ArmSpec,
-    DirectLift,
-    EstimatorSettings,
-    NoiseModel,
-    Push,
-    RestStartFilter,
-    make_controller,
-    make_estimator,
-    noise_model,
-    recommended_weights,
-    run_pose_closed_loop,
-)
+from koopmpc.estimation import LiftedKalmanFilter, NoiseModel, noise_model
+from koopmpc.experiments.closed_loop import ArmSpec, Push, arm_controller, run_pose_controller
 from koopmpc.loop import run_open_loop
 from koopmpc.model import KoopmanModel
 from koopmpc.observables import Delays, Identity, Projected
@@ -72,20 +60,16 @@ def linear_model() -> KoopmanModel:
     return KoopmanModel(A, B, np.eye(2), dt=1.0 / 30.0, observables=Identity())
 
 
-def exact_noise() -> NoiseModel:
-    return NoiseModel(process_noise=1e-6 * np.eye(2), reconstruction_variance=np.zeros(2))
-
-
 TARGET = np.array([1.5, 1.0])  # reachable: u_ss = B^-1 (I - A) y = (0.6, 0.6) inside [0, 1]
 
 
-def closed_loop(bias, settings_=None, seconds=6.0, **plant_kw):
-    model = linear_model()
-    ctrl = MPC(model, 15, 1.0, 1e-3, input_map=BOUNDS, S=1e-3)
-    est = make_estimator(model, exact_noise(), settings_ or EstimatorSettings(marker_noise_mm=0.01,
-                                                                             disturbance_noise_mm2=1e-3))
-    return run_pose_closed_loop(model, lambda: LinearPlant(bias, **plant_kw), TARGET, seconds, controller=ctrl,
-                                estimator=est)
+def controller(offset_free: bool = True, **kw) -> KoopmanController:
+    return KoopmanController(linear_model(), input_map=BOUNDS, horizon=15, R=1e-3, S=1e-3, process_noise=1e-6,
+                             marker_noise_mm=0.01, disturbance_noise=1e-3, offset_free=offset_free, **kw)
+
+
+def closed_loop(bias, seconds=6.0, offset_free=True, **plant_kw):
+    return run_pose_controller(controller(offset_free), lambda: LinearPlant(bias, **plant_kw), TARGET, seconds)
 
 
 def test_offset_free_closed_loop_removes_the_bias_that_open_loop_keeps():
@@ -106,7 +90,7 @@ def test_offset_free_closed_loop_removes_the_bias_that_open_loop_keeps():
 
 
 def test_without_offset_free_estimation_the_bias_stays():
-    cl = closed_loop(np.array([0.3, -0.2]), EstimatorSettings(marker_noise_mm=0.01, offset_free=False))
+    cl = closed_loop(np.array([0.3, -0.2]), offset_free=False)
     assert cl.steady_state_error_mm > 0.05
 
 
@@ -119,36 +103,23 @@ def test_offset_free_with_noise_and_lost_readings():
 @settings(max_examples=15, deadline=None)
 @given(st.floats(-3.0, 6.0), st.floats(-3.0, 6.0))
 def test_commands_stay_within_bounds_for_any_target(a, b):
-    model = linear_model()
-    ctrl = MPC(model, 10, 1.0, 1e-4, input_map=BOUNDS, S=1e-4)
-    est = make_estimator(model, exact_noise(), EstimatorSettings(marker_noise_mm=0.01))
-    run = run_pose_closed_loop(model, lambda: LinearPlant((0.5, 0.5)), np.array([a, b]), 1.0, controller=ctrl,
-                               estimator=est)
+    ctrl = KoopmanController(linear_model(), input_map=BOUNDS, horizon=10, R=1e-4, S=1e-4, process_noise=1e-6,
+                             marker_noise_mm=0.01)
+    run = run_pose_controller(ctrl, lambda: LinearPlant((0.5, 0.5)), np.array([a, b]), 1.0)
     assert run.bound_violations == 0
     assert np.all(run.u >= 0.0) and np.all(run.u <= 1.0)
 
 
-def test_rest_start_filter_fills_never_seen_channels_and_starts_d_at_the_reconstruction_error():
+def test_the_filter_starts_from_rest_and_d_at_the_reconstruction_error():
     P = np.array([[1.0, 1.0]]) / np.sqrt(2.0)  # a one-mode "reduction" of the 2-output Identity model
     model = KoopmanModel([[0.9]], [[0.1, 0.1]], P.T, dt=1.0, observables=Projected(Identity(), P))
     rest = np.array([2.0, -1.0])
-    f = RestStartFilter(model, 1e-4, 0.01, rest_output=rest, disturbance="output")
+    f = LiftedKalmanFilter(model, 1e-4, 0.01, rest_output=rest, disturbance="output", mode="steady_state")
     hist = np.array([[np.nan, 5.0], [np.nan, 3.0]])  # channel 0 never seen
     z = f.initialize_from_history(hist, np.zeros((1, 2)))
     y_filled = np.array([2.0, 3.0])
     np.testing.assert_allclose(z, P @ y_filled)
     np.testing.assert_allclose(f.disturbance, y_filled - model.C @ z)  # d0: what C z misses of y
-
-
-def test_direct_lift_holds_lost_readings():
-    model = KoopmanModel(np.eye(6), np.zeros((6, 1)), np.hstack([np.eye(2), np.zeros((2, 4))]), dt=1.0,
-                         observables=Delays(2))
-    est = DirectLift(model, rest_output=[9.0, 9.0])
-    est.initialize_from_history(np.array([[1.0, np.nan]]), np.zeros((1, 1)))
-    np.testing.assert_allclose(est.z, [1.0, 9.0] * 3)
-    z = est.update(np.array([np.nan, 4.0]), np.zeros(1))
-    np.testing.assert_allclose(z, [1.0, 4.0, 1.0, 9.0, 1.0, 9.0])
-    assert est.disturbance is None and est.disturbance_model is None
 
 
 def test_noise_model_of_an_exact_model():
@@ -168,28 +139,22 @@ def test_noise_model_of_an_exact_model():
     assert nm_red.reconstruction_variance[0] == pytest.approx(0.0, abs=1e-20)
 
 
-def test_controller_and_estimator_factories():
-    model = linear_model()
-    assert isinstance(make_controller(model, input_map=BOUNDS), MPC)
-    assert isinstance(make_controller(model, "lqr", input_map=BOUNDS, R=1.0), LQR)
-    with pytest.raises(KoopmpcError, match="kind"):
-        make_controller(model, "pid")
-    with pytest.raises(KoopmpcError, match="noise"):
-        make_estimator(model)
-    with pytest.raises(KoopmpcError, match="kind"):
-        make_estimator(model, exact_noise(), EstimatorSettings(kind="ukf"))  # type: ignore[arg-type]
-    assert isinstance(make_estimator(model, settings=EstimatorSettings(kind="lift")), DirectLift)
-    P = np.eye(2)[:1]
-    reduced = KoopmanModel([[0.8]], B[:1], P.T, dt=1.0, observables=Projected(Identity(), P))
-    assert recommended_weights(model) != recommended_weights(reduced)
+def test_arm_controller_uses_the_noise_model_and_the_valves_play():
+    model = KoopmanModel(0.9 * np.eye(2), np.full((2, 3), 0.1), np.eye(2), dt=1.0 / 30.0, observables=Identity())
+    nm = NoiseModel(process_noise=1e-6 * np.eye(2), reconstruction_variance=np.array([0.0, 4.0]))
+    ctrl = arm_controller(model, nm)
+    assert ctrl.valve_play == pytest.approx(0.04)
+    np.testing.assert_allclose(np.diag(ctrl.estimator._R), [0.01, 4.01])
+    assert arm_controller(model, nm, valve_play=0.0).valve_play == 0.0
 
 
 def test_arm_spec_is_picklable_and_describes_the_arm():
-    spec = ArmSpec.mismatched(seed=3, push=Push((0.1, 0.0, 0.0), 1.0, 0.5))
+    spec = ArmSpec.mismatched(seed=3, push=Push((0.1, 0.0, 0.0), 1.0, 0.5), overrides=(("valve_play", 0.0),))
     again = pickle.loads(pickle.dumps(spec))
     assert again == spec and again.label == "mismatched+push"
     params = spec.parameters()
     assert params.tip_mass_kg == pytest.approx(0.05) and params.muscle_gain_factor == pytest.approx(0.85)
+    assert params.valve_play == 0.0
     assert ArmSpec().label == "nominal"
     assert Push(start_s=1.0, duration_s=0.5).active(1.2) and not Push(start_s=1.0, duration_s=0.5).active(1.6)
 
@@ -211,7 +176,7 @@ def test_a_few_seconds_on_the_arm_stay_in_bounds_and_are_timed(arm_model):
     rest = spec()
     rest.reset()
     y_ref = rest.markers_mm + np.tile([5.0, 0.0, 0.0], 15)
-    run = run_pose_closed_loop(model, spec, y_ref, 2.0, noise=data, rest_output=rest.markers_mm)
+    run = run_pose_controller(arm_controller(model, data, rest_output=rest.markers_mm), spec, y_ref, 2.0)
     assert run.bound_violations == 0
     assert np.all(run.u >= 0.3) and np.all(run.u <= 0.85)
     assert np.all(np.isfinite(run.error_mm))

@@ -565,3 +565,52 @@ def test_lqr_terminal_cost_and_riccati_agree():
     X, _ = solve_dare(model.A, model.B, model.C.T @ model.C, 0.1 * np.eye(2))
     np.testing.assert_allclose(mpc._data.P, X - model.C.T @ model.C, rtol=1e-9, atol=1e-12)
     assert np.linalg.eigvalsh(mpc._data.P).min() > -1e-10
+
+
+# ---------------------------------------------------------------------- reference preview
+@pytest.mark.parametrize("formulation", ["condensed", "sparse"])
+@pytest.mark.parametrize("terminal", [None, "lqr"])
+def test_preview_with_equal_rows_is_the_constant_target(formulation, terminal):
+    model = random_model(4, 2, 3, seed=11)
+    im = InputMap.box([-1.0, -1.0], [1.0, 1.0])
+    mpc = MPC(model, 6, 1.0, 0.1, input_map=im, S=0.05, formulation=formulation, terminal_cost=terminal,
+              solver="clarabel" if formulation == "sparse" else None)
+    z, y, d = np.array([0.3, -0.2, 0.1, 0.0]), np.array([0.5, -0.4, 0.2]), np.array([0.1, 0.0, -0.1])
+    mpc.reset(u_prev=np.zeros(2))
+    a = mpc.plan(z, y, disturbance=d)
+    mpc.reset(u_prev=np.zeros(2))
+    b = mpc.plan(z, np.tile(y, (6, 1)), disturbance=d)
+    np.testing.assert_allclose(b.u, a.u, atol=1e-6)
+    assert b.cost == pytest.approx(a.cost, rel=1e-6, abs=1e-9)
+
+
+def test_preview_condensed_and_sparse_agree_and_match_a_reference_solver():
+    model = random_model(4, 2, 3, seed=12)
+    im = InputMap.box([-1.0, -1.0], [1.0, 1.0])
+    N = 5
+    Y = np.random.default_rng(4).normal(size=(N, 3))
+    z = np.array([0.2, 0.1, -0.3, 0.4])
+    plans = []
+    for formulation, solver in (("condensed", "daqp"), ("sparse", "clarabel")):
+        mpc = MPC(model, N, 1.0, 0.1, input_map=im, S=0.0, formulation=formulation, solver=solver)
+        mpc.reset(u_prev=np.zeros(2))
+        plans.append(mpc.plan(z, Y))
+    np.testing.assert_allclose(plans[0].u, plans[1].u, atol=1e-5)
+    # the same problem written out in cvxpy: row k of Y is the target of y_{k+1}, u_k pulls to its u_ref
+    A, B, C = model.A, model.B, model.C
+    steady = mpc._targets
+    U = cp.Variable((N, 2))
+    zk, cost = z, 0
+    for k in range(N):
+        zk = A @ zk + B @ U[k]
+        u_ref = steady.solve(Y[k], warn=False).u_ref
+        cost += cp.sum_squares(C @ zk - Y[k]) + 0.1 * cp.sum_squares(U[k] - u_ref)
+    cp.Problem(cp.Minimize(cost), [U >= -1, U <= 1]).solve(solver="CLARABEL")
+    np.testing.assert_allclose(plans[0].u, U.value, atol=1e-5)
+
+
+def test_preview_of_the_wrong_shape_is_refused():
+    model = random_model(3, 2, 2, seed=1)
+    mpc = MPC(model, 4, 1.0, 0.1, input_map=InputMap.box([-1.0, -1.0], [1.0, 1.0]))
+    with pytest.raises(KoopmpcError, match="preview"):
+        mpc.step(np.zeros(3), np.zeros((3, 2)))

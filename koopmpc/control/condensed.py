@@ -18,7 +18,9 @@ With reference preview (Korda and Mezic 2018, the tracked output given along the
 ``Y_t = [y_t,1; ...; y_t,N]``) the constant-target column block ``G`` becomes ``G_N`` acting on
 the stacked ``Y_t``: ``q = F z + G_N Y_t + D u_prev + h``, still one matrix-vector product per
 step. ``G = G_N (1_N (x) I_p)``: a constant target is the special case of equal rows. Stage
-``k`` pulls ``u_k`` toward the steady-state input of ``y_t,k+1`` (the output it moves toward).
+``k`` pulls ``u_k`` toward the steady-state input of ``y_t,k+1`` (the output it moves toward),
+and the rate weight acts on ``u_k - u_{k-1}`` minus the change of those steady-state inputs, so
+that a move at the target's own pace costs nothing (both vanish for a constant target).
 
 The sparse form keeps the states ``z_1..z_N`` as variables with the dynamics as equality rows;
 it is larger but its matrices are sparse and do not grow with ``N`` squared.
@@ -436,8 +438,12 @@ def condensed_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQ
     # g = Gamma'Qbar(Phi z + psi - 1 y_t) - Rbar 1 u_ref - D'Sbar e1 u_prev + GN'P(A^N z + wN - z_ref)
     Hc = Gamma.T @ Qbar_Gamma + Rbar + (D.T @ Sbar @ D).toarray()
     F = Qbar_Gamma.T @ Phi  # (N m, n): Gamma' Qbar Phi, precomputed once
-    # preview: column block j of G_N multiplies y_t,j+1 (stage j's output and its steady-state input)
+    # preview: column block j of G_N multiplies y_t,j+1 (stage j's output and its steady-state input);
+    # the rate term weighs each move's change relative to the change of the steady-state input along
+    # the previewed target, (D U - L Y_t)' Sbar (D U - L Y_t), so that S resists deviations from the
+    # target's own pace, not the pace itself (L Y_t = 0 for a constant target)
     G_N = -Qbar_Gamma.T - np.kron(np.eye(N), data.R @ data.K_u)
+    G_N -= D.T @ (Sbar @ _rate_preview(data, first_move_free))
     h = Qbar_Gamma.T @ psi - np.tile(data.R @ data.u_ref0, N)
     q_u = None
     if not first_move_free and np.any(data.S):
@@ -556,7 +562,8 @@ def sparse_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQP:
     if data.P is not None:
         terminal = sp.hstack([sp.csr_matrix((n, (N - 1) * p)), sp.csr_matrix(data.P @ data.K_z)], format="csr")
     q_Y = -2 * s * sp.vstack([
-        sp.kron(sp.eye(N), sp.csr_matrix(data.R @ data.K_u)),
+        sp.kron(sp.eye(N), sp.csr_matrix(data.R @ data.K_u))
+        + sp.csr_matrix(D.T @ (Sbar @ _rate_preview(data, first_move_free))),
         sp.kron(sp.eye(N), sp.csr_matrix(CQ)) + sp.vstack([sp.csr_matrix((nz - n, N * p)), terminal]),
         sp.csr_matrix((ns, N * p)),
     ], format="csr")  # fmt: skip
@@ -671,6 +678,17 @@ def _soft_output_rows(data: MPCData, nv: int, slack_start: int, stage_rows, stag
             lo.append(bound if side > 0 else np.full(idx.size, -np.inf))
             hi.append(np.full(idx.size, np.inf) if side > 0 else bound)
     return sp.vstack(rows, format="csr"), np.concatenate(lo), np.concatenate(hi), np.concatenate(which)
+
+
+def _rate_preview(data: MPCData, first_move_free: bool) -> np.ndarray:
+    """``L`` with ``(L Y_t)_k = K_u (y_t,k+1 - y_t,k)`` for moves ``k >= 1`` (zero for ``k = 0``), rows as ``D U``."""
+    N, m, p = data.horizon, data.n_inputs, data.n_outputs
+    L = np.zeros((N, m, N, p))
+    for k in range(1, N):
+        L[k, :, k, :] = data.K_u
+        L[k, :, k - 1, :] = -data.K_u
+    L = L.reshape(N * m, N * p)
+    return L[m:] if first_move_free else L
 
 
 def _block_apply(Q: np.ndarray, V: np.ndarray, N: int) -> np.ndarray:

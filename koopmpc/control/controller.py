@@ -37,10 +37,12 @@ __all__ = ["ControllerStatus", "KoopmanController"]
 
 #: Output weight per mm^2 on every marker coordinate (1 mm anywhere costs the same).
 DEFAULT_Q_PER_MM2 = 1.0
-#: Command and command-change weights per duty^2, one setting for every model (chosen on the
-#: simulated arm with data the models were not fitted on; ``docs/closed_loop.md``).
-DEFAULT_R_PER_DUTY2 = 3e5
-DEFAULT_S_PER_DUTY2 = 1e5
+#: Command and command-change weights per duty^2, one setting for every model (chosen once on
+#: the simulated arm, three arm seeds the models were not fitted on; ``docs/closed_loop.md``): the
+#: heavy rate weight keeps marker noise out of the commands, the light command weight leaves the
+#: offset-free loop free to reach the target (it acts like integral action).
+DEFAULT_R_PER_DUTY2 = 1e5
+DEFAULT_S_PER_DUTY2 = 1e6
 #: MPC horizon (samples; 1 s at 30 Hz).
 DEFAULT_HORIZON = 30
 #: Marker noise standard deviation the filter assumes (mm).
@@ -115,7 +117,7 @@ class KoopmanController:
         Output weight (per output unit squared; default 1 per mm^2 on every coordinate).
     R, S : float or array_like, optional
         Weights of the command's distance from the steady-state input and of its change per
-        sample (per duty^2; defaults 3e5 and 1e5, the same for every model).
+        sample (per duty^2; defaults 1e5 and 1e6, the same for every model).
     solver : str or QPSolver, optional
         QP backend (default DAQP on the condensed QP).
     du_max : float or array_like, optional
@@ -140,6 +142,16 @@ class KoopmanController:
         meaningless for a delay model fitted on raw coordinates (eigenvalue 1): give it.
     dt : float, optional
         Sample period (s) for a callable ``y_ref``; default ``model.dt``.
+    valve_play : float
+        Half-width of the valves' play (backlash) in command units, measured once for the
+        hardware (0.04 duty on the simulated arm): the effective duty ``e`` follows the command
+        only once it is more than ``valve_play`` away (``e = clip(e, u - play, u + play)``). With
+        ``valve_play > 0`` the MPC plans the effective duty ``v`` (the filter is fed ``e``) and
+        the command inverts the play: ``u = v + play`` when ``v > e + play_deadband``,
+        ``v - play`` when ``v < e - play_deadband``, else the previous command. 0: no play model.
+    play_deadband : float
+        Moves of the effective duty smaller than this are not made (avoids command jumps of
+        ``2 play`` for noise-sized corrections; 0 by default).
     **mpc_options
         Further :class:`MPC` arguments (``terminal_cost``, ``output_bounds``, ``time_limit``, ...).
 
@@ -192,6 +204,8 @@ class KoopmanController:
         process_noise_scale: float = 1.0,
         rest_output: Any = None,
         dt: float | None = None,
+        valve_play: float = 0.0,
+        play_deadband: float = 0.0,
         **mpc_options: Any,
     ) -> None:
         from koopmpc.estimation import LiftedKalmanFilter
@@ -247,6 +261,12 @@ class KoopmanController:
             self._arrays["du_max"] = self.mpc.du_max
         self._M, self._c = input_map.model_input_map(B.shape[1])
         self._p, self._m = p, input_map.n_variables
+        self.valve_play = float(valve_play)
+        self.play_deadband = float(play_deadband)
+        if self.valve_play < 0 or self.play_deadband < 0:
+            raise KoopmpcError(f"valve_play and play_deadband must be >= 0, got {valve_play}, {play_deadband}")
+        self._config.update(valve_play=self.valve_play, play_deadband=self.play_deadband)
+        self._e: np.ndarray | None = None  # the valves' effective duty (play model)
         self._u: np.ndarray | None = None  # the command held since the last sample
         self._k = 0  # samples since reset (time of the newest measurement = k dt)
         self.status: ControllerStatus | None = None
@@ -292,6 +312,7 @@ class KoopmanController:
         self.estimator.initialize_from_history(y, u_model, warn=False)
         self.mpc.reset(u_prev=held)
         self._u = held.copy()
+        self._e = held.copy()
         self._k = 0
         self.status = None
 
@@ -320,12 +341,24 @@ class KoopmanController:
         self._k += 1
         yy = as_array(y, "y", ndim=1, allow_nan=True)
         est = self.estimator
-        z = est.update(yy, self._M @ self._u + self._c)
+        play = self.valve_play
+        z = est.update(yy, self._M @ (self._e if play else self._u) + self._c)
         d = est.disturbance
         t1 = time.perf_counter()
         rows = self._reference(y_ref)
-        u = self.mpc.step(z, rows, disturbance=d)
-        u = np.minimum(np.maximum(u, self.input_map.lower), self.input_map.upper)  # exact, whatever the solver
+        lo, hi = self.input_map.lower, self.input_map.upper
+        v = self.mpc.step(z, rows, disturbance=d)
+        v = np.minimum(np.maximum(v, lo), hi)  # exact, whatever the solver
+        if play:
+            # play inverse: the valve follows the command only beyond +-play, so ask for v +- play
+            # in the direction the effective duty must move (and hold the command inside the band)
+            e = self._e
+            u = np.where(v > e + self.play_deadband, v + play, np.where(v < e - self.play_deadband, v - play, self._u))
+            u = np.minimum(np.maximum(u, lo), hi)
+            self._e = np.minimum(np.maximum(e, u - play), u + play)
+            self.mpc.u_prev = self._e
+        else:
+            u = v
         t2 = time.perf_counter()
         self._u = u
         st = self.mpc.status
@@ -449,6 +482,7 @@ class KoopmanController:
                    marker_noise_mm=config["marker_noise_mm"], offset_free=config["offset_free"],
                    disturbance_noise=config["disturbance_noise"], process_noise=arrays["process_noise"],
                    measurement_noise=arrays["measurement_noise"], rest_output=rest, dt=config["dt"],
+                   valve_play=config.get("valve_play", 0.0), play_deadband=config.get("play_deadband", 0.0),
                    **config["mpc_options"])
 
     def __repr__(self) -> str:

@@ -2,8 +2,9 @@
 
 The target is the steady pose of the noise-free arm under a chosen inlet command (the
 controller trials of ``docs/plant.md`` use ``u = (0.7, 0.45, 0.35)``). ``--controller lqr`` plays the
-paper's open-loop LQR plan; ``--controller mpc`` closes the loop with MPC and the lifted Kalman
-filter (noisy markers, 10% of readings lost).
+paper's open-loop LQR plan; ``--controller mpc`` closes the loop with the
+:class:`~koopmpc.control.KoopmanController` (lifted Kalman filter + MPC; noisy markers, 10% of
+readings lost).
 """
 
 from __future__ import annotations
@@ -53,11 +54,17 @@ def run_control_command(args: argparse.Namespace) -> int:
                    "start_error_mm": run.start_error_mm, "clipped_steps": run.n_clipped,
                    "bound_violations": run.bound_violations}
     else:
-        from koopmpc.experiments.closed_loop import ArmSpec, run_pose_closed_loop
+        from koopmpc.experiments.closed_loop import ArmSpec, arm_controller, run_pose_controller
 
-        noise = Dataset.load(args.data) if args.data is not None else None
-        run = run_pose_closed_loop(model, ArmSpec(seed=args.seed), y_ref, args.seconds, noise=noise)
-        summary = {"controller": "closed-loop MPC + lifted Kalman filter",
+        if args.data is None:
+            raise KoopmpcError("--controller mpc needs --data (a recording the model was not fitted on, for the "
+                               "filter's noise)")
+        arm = ArmSpec(seed=args.seed)
+        probe = arm()
+        probe.reset()
+        ctrl = arm_controller(model, Dataset.load(args.data), rest_output=probe.markers_mm)
+        run = run_pose_controller(ctrl, arm, y_ref, args.seconds)
+        summary = {"controller": "closed loop: KoopmanController (lifted Kalman filter + MPC)",
                    "steady_state_error_mm": run.steady_state_error_mm, "rms_error_mm": run.rms_error_mm,
                    "start_error_mm": run.start_error_mm, "bound_violations": run.bound_violations,
                    "solver_fallbacks": run.n_fallbacks}

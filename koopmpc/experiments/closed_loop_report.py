@@ -1,5 +1,5 @@
 """Summaries, figures and the report section of the closed-loop study
-(:func:`koopmpc.experiments.closed_loop.run_closed_loop_study`)."""
+(:func:`koopmpc.experiments.closed_loop_study.run_closed_loop_study`)."""
 
 from __future__ import annotations
 
@@ -10,29 +10,105 @@ from typing import Any
 import numpy as np
 
 from koopmpc.control.input_map import InputMap
-from koopmpc.experiments.closed_loop import (
-    SIDE_LOAD_MAGNITUDE_N,
-    ClosedLoopRun,
-    _fmt,
-    _model_name,
-)
-from koopmpc.experiments.poses import STEADY_WINDOW_S
+from koopmpc.experiments.closed_loop import ClosedLoopRun
+from koopmpc.experiments.poses import STEADY_WINDOW_S, model_label, write_rows_csv
+
+#: The targets of the closed loop (mm, ms) the report checks.
+TARGET_STEADY_STATE_MM = 1.0
+TARGET_TRACKING_MM = 3.5
+TARGET_SIDE_LOAD_MM = 1.5
+TARGET_STEP_MS = 1.0
 
 
-def _targets(summary: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
-    """The study's targets per pose and model: mismatched CL <= OL / 5; nominal CL <= OL + 1 mm."""
+def _fmt(x: Any, digits: int = 1) -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{digits}f}"
+
+
+def _model_name(key: str, n_lift: int) -> str:
+    return f"{model_label(key)} (n={n_lift})"
+
+
+def _pick(runs: Sequence[ClosedLoopRun], name: str, arm: str, pose: str, key: str) -> ClosedLoopRun | None:
+    return next((r for r in runs if (r.name, r.arm, r.pose, r.model) == (name, arm, pose, key)), None)
+
+
+def _pose_summary(poses: Mapping[str, Any], keys: Sequence[str], runs: Sequence[ClosedLoopRun]) -> dict[str, Any]:
     out: dict[str, Any] = {}
+    for p in poses:
+        entry: dict[str, Any] = {}
+        for label, name, arm in (("closed_loop_mpc", "closed_loop_mpc", "nominal"),
+                                 ("open_loop_lqr_replayed", "open_loop_lqr", "nominal"),
+                                 ("mismatch_open_loop_lqr", "open_loop_lqr", "mismatched"),
+                                 ("mismatch_closed_loop_mpc", "closed_loop_mpc", "mismatched")):
+            found = {k: _pick(runs, name, arm, p, k) for k in keys}
+            entry[label] = {k: r.steady_state_error_mm for k, r in found.items() if r is not None}
+            entry[label + "_rms"] = {k: r.rms_error_mm for k, r in found.items() if r is not None}
+        sens = sorted({r.name for r in runs if r.name.startswith("open_loop_lqr_R=")})
+        for arm, label in (("nominal", "nominal_open_loop_lqr_R_sensitivity"),
+                           ("mismatched", "mismatch_open_loop_lqr_R_sensitivity")):
+            entry[label] = {n.split("_R=")[1]: {k: r.steady_state_error_mm for k in keys
+                                                 if (r := _pick(runs, n, arm, p, k)) is not None} for n in sens}
+        out[p] = entry
+    return out
+
+
+def _cells(runs: Sequence[ClosedLoopRun], poses: Mapping[str, Any]) -> dict[str, Any]:
+    """Mean and spread over seeds per (arm, pose) of a light task's runs."""
+    cells = {}
+    for arm in ("nominal", "mismatched"):
+        for p in poses:
+            v = np.array([r.steady_state_error_mm for r in runs if r.arm == arm and r.pose == p])
+            w = np.array([r.rms_error_mm for r in runs if r.arm == arm and r.pose == p])
+            if v.size:
+                cells[f"{arm}/{p}"] = {"ss_mean_mm": float(np.mean(v)), "ss_std_mm": float(np.std(v)),
+                                       "rms_mean_mm": float(np.mean(w))}
+    ss = [r.steady_state_error_mm for r in runs]
+    return {"cells": cells, "ss_mean_mm": float(np.mean(ss)), "ss_max_mm": float(np.max(ss)),
+            "mean_abs_du": float(np.mean([r.mean_abs_du for r in runs]))}
+
+
+def _by_model(keys: Sequence[str], runs: Sequence[ClosedLoopRun]) -> dict[str, Any]:
+    out = {}
+    for k in keys:
+        cl = [r for r in runs if r.model == k and r.name == "closed_loop_mpc"]
+        if cl:
+            out[k] = {"n_lift": int(cl[0].n_lift),
+                      "steady_state_mm": float(np.mean([r.steady_state_error_mm for r in cl])),
+                      "rms_mm": float(np.mean([r.rms_error_mm for r in cl])),
+                      "step_us": float(1e3 * np.median([r.step_time_ms["median"] for r in cl])),
+                      "step_p95_us": float(1e3 * np.max([r.step_time_ms["p95"] for r in cl])),
+                      "step_max_us": float(1e3 * np.max([r.step_time_ms["max"] for r in cl])),
+                      "fallbacks": int(sum(r.n_fallbacks for r in cl))}
+    return out
+
+
+def _targets(summary: Mapping[str, Any], keys: Sequence[str], tracking: Mapping[str, Any],
+             push: Mapping[str, Any], by_model: Mapping[str, Any], violations: int) -> dict[str, Any]:
+    """The closed loop's targets: full-model steady state, RMS against open loop, tracking, load, cost."""
+    full_ss = {f"{arm}/{p}": e[label].get("full") for p, e in summary.items()
+               for arm, label in (("nominal", "closed_loop_mpc"), ("mismatched", "mismatch_closed_loop_mpc"))}
+    rms_cases = {}
     for p, e in summary.items():
         for k in keys:
-            ol_m, cl_m = e["mismatch_open_loop_lqr"].get(k), e["mismatch_closed_loop_mpc"].get(k)
-            ol_n, cl_n = e["open_loop_lqr_replayed"].get(k), e["closed_loop_mpc"].get(k)
-            out[f"{p}/{k}"] = {
-                "mismatch_ratio": None if ol_m is None or cl_m is None else cl_m / ol_m,
-                "mismatch_met": None if ol_m is None or cl_m is None else bool(cl_m <= ol_m / 5),
-                "nominal_margin_mm": None if ol_n is None or cl_n is None else cl_n - ol_n,
-                "nominal_met": None if ol_n is None or cl_n is None else bool(cl_n <= ol_n + 1.0),
-            }
-    return out
+            for arm, cl, ol in (("nominal", "closed_loop_mpc_rms", "open_loop_lqr_replayed_rms"),
+                                ("mismatched", "mismatch_closed_loop_mpc_rms", "mismatch_open_loop_lqr_rms")):
+                a, b = e[cl].get(k), e[ol].get(k)
+                if a is not None and b is not None:
+                    rms_cases[f"{p}/{k}/{arm}"] = {"closed_mm": a, "open_mm": b, "met": bool(a <= b)}
+    track = {key: v["rms_after_mm"] for key, v in tracking.get("runs", {}).items()
+             if key.startswith("closed_loop_mpc/full/")}
+    load = push.get("runs", {}).get("closed_loop_mpc", {}).get("steady_state_mm")
+    step_ms = by_model.get("full", {}).get("step_us", float("nan")) / 1e3
+    finite_ss = [v for v in full_ss.values() if v is not None]
+    return {
+        "full_steady_state_mm": full_ss,
+        "full_steady_state_met": bool(finite_ss) and all(v <= TARGET_STEADY_STATE_MM for v in finite_ss),
+        "rms_cases": rms_cases, "rms_met": all(v["met"] for v in rms_cases.values()),
+        "rms_failed": [k for k, v in rms_cases.items() if not v["met"]],
+        "tracking_mm": track, "tracking_met": bool(track) and all(v <= TARGET_TRACKING_MM for v in track.values()),
+        "side_load_mm": load, "side_load_met": load is not None and load <= TARGET_SIDE_LOAD_MM,
+        "violations": violations, "step_ms_full": step_ms, "step_met": bool(step_ms <= TARGET_STEP_MS),
+    }
 
 
 def _tracking_summary(tracking: Mapping[str, Any]) -> dict[str, Any]:
@@ -51,7 +127,7 @@ def _tracking_summary(tracking: Mapping[str, Any]) -> dict[str, Any]:
             "tip_rms_after_mm": float(np.sqrt(np.nanmean(np.sum((r.y_true[r.t >= after, -3:] - tip[r.t >= after]) ** 2,
                                                                axis=1)))),
             "mean_abs_du": r.mean_abs_du, "bound_violations": r.bound_violations,
-            "lookahead_s": r.info.get("lookahead_s"),
+            "preview": r.info.get("preview"),
         }
     return out
 
@@ -115,7 +191,7 @@ def _figures(ctx: Any, out: Path, poses: Mapping[str, Any], keys: Sequence[str],
                                               _plot_tip_paths(tracking, out / "closed_loop_tracking_path.png"))
     if push_runs:
         curves = {r.name.replace("_", " "): (r.t, r.error_mm) for r in push_runs}
-        force = np.asarray(push_runs[0].info.get("force_N", [SIDE_LOAD_MAGNITUDE_N]), dtype=float)
+        force = np.asarray(push_runs[0].info.get("force_N", [0.1]), dtype=float)
         path = plot_error_curves(curves, out / "closed_loop_side_load.png",
                                  f"constant side load {np.linalg.norm(force):g} N on the tip from t = {push_start:g} s")
         figures["side_load"] = ctx.figure("closed_loop_side_load", path)
@@ -150,14 +226,99 @@ def _plot_tip_paths(tracking: Mapping[str, Any], path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def summarize_and_report(
+    ctx: Any, out: Path, poses: Mapping[str, Any], keys: Sequence[str], main_runs: Sequence[ClosedLoopRun],
+    ablation_runs: Mapping[str, Sequence[ClosedLoopRun]], bound_runs: Mapping[str, Sequence[ClosedLoopRun]],
+    tracking: Mapping[str, Any], push_runs: Sequence[ClosedLoopRun], push_start: float, load: Sequence[float],
+    floor_rows: Sequence[Mapping[str, Any]], settings: dict[str, Any], quick: bool,
+) -> dict[str, Any]:
+    """Tables, files, figures and the report section of the study; fills ``ctx.shared["closed_loop_by_model"]``."""
+    from koopmpc.files import write_json_atomic
+
+    summary_poses = _pose_summary(poses, keys, main_runs)
+    all_runs = (list(main_runs) + [r for o in ablation_runs.values() for r in o]
+                + [r for o in bound_runs.values() for r in o] + list(tracking["runs"]) + list(push_runs))
+    violations = int(sum(r.bound_violations for r in all_runs))
+    by_model = _by_model(keys, main_runs)
+    ctx.shared["closed_loop_by_model"] = by_model
+    ablation = {name: _cells(runs, poses) for name, runs in ablation_runs.items()}
+    bounds = {name: _cells(runs, poses) for name, runs in bound_runs.items()}
+    track_summary = _tracking_summary(tracking)
+    push_summary = _push_summary(push_runs, push_start, load)
+    for name in ("closed_loop_mpc", "open_loop_lqr"):
+        r = _pick(main_runs, name, "nominal", next(iter(poses)) if "static" not in poses else "static", "full")
+        if r is not None and name in push_summary["runs"]:
+            push_summary["runs"][name]["steady_state_without_load_mm"] = r.steady_state_error_mm
+    targets = _targets(summary_poses, keys, track_summary, push_summary, by_model, violations)
+    write_rows_csv(out / "closed_loop_runs.csv", [r.summary() for r in all_runs])
+    figures = _figures(ctx, out, poses, keys, main_runs, tracking, push_runs, push_start, quick)
+    if not quick:
+        figures.update(_animations(ctx, out, main_runs, tracking))
+    write_json_atomic(out / "closed_loop.json", {
+        "poses": summary_poses, "targets": targets, "by_model": by_model, "ablation": ablation, "bounds": bounds,
+        "floors": list(floor_rows), "tracking": track_summary, "disturbance": push_summary, "settings": settings,
+        "figures": figures})
+    report = _report(poses, keys, summary_poses, targets, ablation, bounds, floor_rows, track_summary,
+                     push_summary, by_model, settings, figures, quick)
+    return {"poses": summary_poses, "bounds_violations": violations, "report": report,
+            "extra": {"tracking": track_summary, "disturbance": push_summary,
+                      "tuning": {"settings": settings, "ablation": ablation, "bounds": bounds,
+                                 "floors": list(floor_rows), "by_model": by_model, "targets": targets}}}
+
+
+def _animations(ctx: Any, out: Path, runs: Sequence[ClosedLoopRun], tracking: Mapping[str, Any]) -> dict[str, str]:
+    """GIFs: open-loop LQR beside the closed loop reaching the static pose (mismatched arm); the moving target."""
+    from koopmpc.plotting.animation import animate_runs
+
+    figs: dict[str, str] = {}
+    ol = _pick(runs, "open_loop_lqr", "mismatched", "static", "full")
+    cl = _pick(runs, "closed_loop_mpc", "mismatched", "static", "full")
+    if ol is not None and cl is not None:
+        path = animate_runs({"open-loop LQR (paper)": ol, "closed loop (KoopmanController)": cl},
+                            out / "closed_loop_pose.gif", target=cl.y_ref,
+                            title="static pose, mismatched arm (tip 50 g, muscles 15% weaker)")
+        figs["animation_pose"] = ctx.figure("closed_loop_animation_pose", path)
+    tr = [r for r in tracking.get("runs", []) if r.arm == "nominal" and r.model == "full"
+          and r.name in ("closed_loop_mpc", "open_loop_lqr_R=1e+03", "feed_forward")]
+    if tr:
+        path = animate_runs({r.name.replace("_", " "): r for r in tr}, out / "closed_loop_tracking.gif",
+                            target=tracking["trajectory"], title="moving target, nominal arm")
+        figs["animation_tracking"] = ctx.figure("closed_loop_animation_tracking", path)
+    return figs
+
+
+def _table_rows(table: Mapping[str, Any]) -> list[str]:
+    cols = list(next(iter(table.values()))["cells"])
+    lines = ["| configuration | " + " | ".join(cols) + " | mean | mean abs. command change |",
+             "|---|" + "---|" * (len(cols) + 2)]
+    for name, a in table.items():
+        cells = " | ".join(f"{v['ss_mean_mm']:.2f} ± {v['ss_std_mm']:.2f} ({v['rms_mean_mm']:.1f})"
+                           for v in a["cells"].values())
+        lines.append(f"| {name} | {cells} | {a['ss_mean_mm']:.2f} | {a['mean_abs_du']:.4f} |")
+    return lines
+
+
+def _yes(flag: Any) -> str:
+    return "yes" if flag else "**no**"
+
+
 def _report(
-    poses: Mapping[str, Any], keys: Sequence[str], models: Mapping[str, Any], summary: Mapping[str, Any],
-    targets: Mapping[str, Any], ablation: Mapping[str, Any], tracking: Mapping[str, Any], push: Mapping[str, Any],
-    timing: Mapping[str, Any], settings: Mapping[str, Any], figures: Mapping[str, str], violations: int, quick: bool,
+    poses: Mapping[str, Any], keys: Sequence[str], summary: Mapping[str, Any], targets: Mapping[str, Any],
+    ablation: Mapping[str, Any], bounds: Mapping[str, Any], floors: Sequence[Mapping[str, Any]],
+    tracking: Mapping[str, Any], push: Mapping[str, Any], by_model: Mapping[str, Any], settings: Mapping[str, Any],
+    figures: Mapping[str, str], quick: bool,
 ) -> str:
-    n_lift = {k: int(np.asarray(models[k].A).shape[0]) for k in keys}
+    from koopmpc.control.controller import (
+        DEFAULT_DISTURBANCE_NOISE_MM2,
+        DEFAULT_HORIZON,
+        DEFAULT_Q_PER_MM2,
+        DEFAULT_R_PER_DUTY2,
+        DEFAULT_S_PER_DUTY2,
+    )
+
+    n_lift = {k: v["n_lift"] for k, v in by_model.items()}
     lines = [
-        "## 6. Closed loop: MPC with a lifted Kalman filter (beyond the paper)\n",
+        "## 6. Closed loop: KoopmanController (lifted Kalman filter + MPC) (beyond the paper)\n",
         "**Question:** the paper's LQR plan runs open loop. Does feedback through a Kalman filter on the same "
         "Koopman models remove what open loop cannot (model error, a different arm, a load), with noisy and "
         "missing markers and within the valves' bounds?\n",
@@ -167,112 +328,104 @@ def _report(
         f"{settings['seconds']:g} s from rest per run; error = RMS over the 15 markers of the true markers' distance "
         f"to the target; steady state = RMS over the last {STEADY_WINDOW_S:g} s. Open loop: the pose study's LQR "
         f"plans (R = {settings['open_loop_R_per_duty2']:g} per duty^2) replayed on the same arms. Closed loop: "
-        f"MPC (horizon {settings['horizon']}, Q = {settings['Q_per_mm2']:g} per mm^2; R, S = "
-        f"{settings['full_model_R_S_per_duty2'][0]:g}, {settings['full_model_R_S_per_duty2'][1]:g} per duty^2 for "
-        f"the full model, {settings['reduced_model_R_S_per_duty2'][0]:g}, "
-        f"{settings['reduced_model_R_S_per_duty2'][1]:g} for reduced ones) on a steady-state lifted Kalman filter "
-        "with an output disturbance (process noise from the model's one-step lifted residuals on the verification "
-        f"half; measurement noise (0.1 mm)^2 plus the model's reconstruction error of the markers: "
+        "`KoopmanController(model, verify, input_map=InputMap.valves(), valve_play=0.04)` with its defaults, the "
+        f"same for every model: MPC horizon {DEFAULT_HORIZON}, Q = {DEFAULT_Q_PER_MM2:g} per mm^2, R = "
+        f"{DEFAULT_R_PER_DUTY2:g}, S = {DEFAULT_S_PER_DUTY2:g} per duty^2; steady-state lifted Kalman filter with "
+        "process noise from the model's one-step residuals on the verification half, measurement noise (0.1 mm)^2 "
+        "plus the model's reconstruction error of the markers on that half ("
         + ", ".join(f"{k} {_fmt(v, 2)} mm" for k, v in settings["reconstruction_rms_mm"].items())
-        + f" RMS; disturbance random walk {settings['disturbance_noise_mm2']:g} mm^2 per sample). "
+        + f" RMS), output disturbance (random walk {DEFAULT_DISTURBANCE_NOISE_MM2:g} mm^2 per sample); the valves' "
+        f"play ({settings['valve_play']:g} duty, measured once for the hardware) inverted in the command. "
         + ("Quick run: the full model only, short runs, no ablation. " if quick else "")
         + f"Runtime {settings['runtime_s']:.1f} s.\n",
-        "### Poses: open-loop LQR (the paper's method) vs closed-loop MPC + Kalman filter\n",
+        "### Targets\n",
+        "| target | measured | met |", "|---|---|---|",
+        "| full model, steady state <= 1.0 mm on both poses, nominal and mismatched | "
+        + ", ".join(f"{k} {_fmt(v, 2)}" for k, v in targets["full_steady_state_mm"].items())
+        + f" mm | {_yes(targets['full_steady_state_met'])} |",
+        f"| closed-loop RMS over the run <= open loop's, every pose x model x arm | "
+        f"{sum(v['met'] for v in targets['rms_cases'].values())} of {len(targets['rms_cases'])} cases"
+        + (f" (not: {', '.join(targets['rms_failed'])})" if targets["rms_failed"] else "")
+        + f" | {_yes(targets['rms_met'])} |",
+        "| moving target with preview <= 3.5 mm RMS | "
+        + ", ".join(f"{k.split('/')[-1]} {_fmt(v, 1)}" for k, v in targets["tracking_mm"].items())
+        + f" mm | {_yes(targets['tracking_met'])} |",
+        f"| 0.1 N side load rejected to <= 1.5 mm | {_fmt(targets['side_load_mm'], 2)} mm | "
+        f"{_yes(targets['side_load_met'])} |",
+        f"| bound violations = 0 | {targets['violations']} | {_yes(targets['violations'] == 0)} |",
+        f"| estimator + controller <= 1 ms median per sample at n = 495 | {_fmt(targets['step_ms_full'], 3)} ms | "
+        f"{_yes(targets['step_met'])} |",
+        "",
+        "### Poses: open-loop LQR (the paper's method) vs closed loop\n",
         "| pose | model | nominal: open loop steady / RMS (mm) | nominal: closed loop steady / RMS (mm) | "
-        "mismatched: open loop steady / RMS (mm) | mismatched: closed loop steady / RMS (mm) | "
-        "mismatched: closed / open | targets met |",
-        "|---|---|---|---|---|---|---|---|",
+        "mismatched: open loop steady / RMS (mm) | mismatched: closed loop steady / RMS (mm) |",
+        "|---|---|---|---|---|---|",
     ]
     for p in poses:
         e = summary[p]
         for k in keys:
-            t = targets[f"{p}/{k}"]
-
             def cell(label: str, k: str = k, e: Mapping[str, Any] = e) -> str:
                 return f"{_fmt(e[label].get(k))} / {_fmt(e[label + '_rms'].get(k))}"
 
-            met = []
-            if t["mismatch_met"] is not None:
-                met.append(("yes" if t["mismatch_met"] else "**no**") + " (<= 1/5)")
-            if t["nominal_met"] is not None:
-                met.append(("yes" if t["nominal_met"] else "**no**") + " (<= +1 mm)")
-            lines.append(f"| {p} | {_model_name(k, n_lift[k])} | {cell('open_loop_lqr_replayed')} | "
+            lines.append(f"| {p} | {_model_name(k, n_lift.get(k, 0))} | {cell('open_loop_lqr_replayed')} | "
                          f"{cell('closed_loop_mpc')} | {cell('mismatch_open_loop_lqr')} | "
-                         f"{cell('mismatch_closed_loop_mpc')} | {_fmt(t['mismatch_ratio'], 2)} | {', '.join(met)} |")
-    sens = {p: summary[p].get("mismatch_open_loop_lqr_R_sensitivity", {}) for p in poses}
-    if any(sens.values()):
-        Rs = list(next(v for v in sens.values() if v))
-        lines += ["", f"The open loop depends on its command weight (the pose study's R = "
-                  f"{settings['open_loop_R_per_duty2']:g} above). Steady-state error (mm) of the open loop at other R, "
-                  "nominal / mismatched arm, beside the closed loop:\n",
-                  "| pose | model | " + " | ".join(f"open loop R = {R}" for R in Rs) + " | closed loop |",
-                  "|---|---|" + "---|" * (len(Rs) + 1)]
-        for p in poses:
-            e = summary[p]
-            for k in keys:
-                cells = [f"{_fmt(e['nominal_open_loop_lqr_R_sensitivity'].get(R, {}).get(k))} / "
-                         f"{_fmt(e['mismatch_open_loop_lqr_R_sensitivity'].get(R, {}).get(k))}" for R in Rs]
-                lines.append(f"| {p} | {_model_name(k, n_lift[k])} | " + " | ".join(cells) + f" | "
-                             f"{_fmt(e['closed_loop_mpc'].get(k))} / {_fmt(e['mismatch_closed_loop_mpc'].get(k))} |")
-    lines.append(f"\nCommands or valve signals outside their bounds in all runs of this step: {violations}.\n")
-    for key in [f"error_{p}" for p in poses] + [f"run_{p}" for p in poses]:
+                         f"{cell('mismatch_closed_loop_mpc')} |")
+    lines.append("")
+    for key in [f"error_{p}" for p in poses] + [f"run_{p}" for p in poses] + ["animation_pose"]:
         if key in figures:
             lines.append(f"![{key}]({figures[key]})\n")
     if ablation:
-        lines += [
-            "### What each ingredient contributes (mean ± std over three arm seeds)\n",
-            "Steady-state error (mm); RMS over the run in brackets.\n",
-            "| model | configuration | " + " | ".join(f"{c}" for c in next(iter(ablation.values()))["cells"])
-            + " | mean | mean abs. command change per sample |",
-            "|---|---|" + "---|" * (len(next(iter(ablation.values()))["cells"]) + 2),
-        ]
-        for name, a in ablation.items():
-            cells = " | ".join(f"{v['ss_mean_mm']:.2f} ± {v['ss_std_mm']:.2f} ({v['rms_mean_mm']:.1f})"
-                               for v in a["cells"].values())
-            lines.append(f"| {a['model']} | {name.split(' | ')[0]}: {a['settings']} | {cells} | "
-                         f"{a['ss_mean_mm']:.2f} | {a['mean_abs_du']:.4f} |")
+        lines += ["### What each ingredient contributes (full model; mean ± std over three arm seeds)\n",
+                  "Steady-state error (mm), RMS over the run in brackets; one change at a time from the final "
+                  "recipe.\n", *_table_rows(ablation), ""]
+    if bounds:
+        lines += ["### What bounds the remaining error (final recipe, full model, three arm seeds)\n",
+                  "The same runs with one imperfection of the arm switched off at a time (the arm's parameters), "
+                  "and with noise-free markers:\n", *_table_rows(bounds), ""]
+    if floors:
+        lines += ["The best any constant command reaches on the clean arm (Nelder-Mead over the three duty "
+                  "cycles, 8 s settles): the pose itself is not the limit.\n",
+                  "| pose | arm | best constant command (mm) | command |", "|---|---|---|---|"]
+        lines += [f"| {f['pose']} | {f['arm']} | {f['floor_mm']:.2f} | {', '.join(f'{u:.3f}' for u in f['u'])} |"
+                  for f in floors]
         lines.append("")
     if tracking.get("runs"):
         lines += [
             "### Moving target\n",
             f"The ideal arm's markers under a rotating muscle activation (period 12 s): the tip sweeps a closed loop "
             f"of {tracking['tip_path_extent_mm'][0]:.0f} x {tracking['tip_path_extent_mm'][1]:.0f} mm. Closed loop "
-            "gets the target 0.3 s ahead (the MPC holds its target constant over the horizon); open loop: the LQR "
-            "law rolled out on the model along the target, and the activation that drew the target (feed-forward). "
-            f"Errors from t = {tracking['error_from_s']:g} s on:\n",
-            "| run | model | arm | RMS marker error (mm) | RMS tip error (mm) |",
-            "|---|---|---|---|---|",
+            "with reference preview (the next 30 samples of the target), and without (the current target held over "
+            "the horizon); open loop: the LQR law rolled out on the model along the target, and the activation that "
+            f"drew the target (feed-forward). Errors from t = {tracking['error_from_s']:g} s on:\n",
+            "| run | model | arm | RMS marker error (mm) | RMS tip error (mm) |", "|---|---|---|---|---|",
         ]
         for key, v in tracking["runs"].items():
             name, model, arm = key.split("/")
             lines.append(f"| {name.replace('_', ' ')} | {model} | {arm} | {v['rms_after_mm']:.1f} | "
                          f"{v['tip_rms_after_mm']:.1f} |")
-        for key in ("tracking_error", "tracking_path"):
+        for key in ("tracking_error", "tracking_path", "animation_tracking"):
             if key in figures:
                 lines.append(f"\n![{key}]({figures[key]})")
         lines.append("")
     if push.get("runs"):
         lines += [
             "### Constant side load on the tip\n",
-            f"A horizontal force of {np.linalg.norm(push['force_N']):g} N (direction "
-            f"({', '.join(f'{f:.2f}' for f in np.asarray(push['force_N']) / np.linalg.norm(push['force_N']))}), at "
-            "right angles to the target's tip displacement) on the last segment from "
-            f"t = {push['start_s']:g} s to the end; static pose, full model, nominal arm:\n",
+            f"A horizontal force of {np.linalg.norm(push['force_N']):g} N on the last segment, at right angles to "
+            f"the target's tip displacement, from t = {push['start_s']:g} s to the end; static pose, full model, "
+            "nominal arm:\n",
             "| run | error before the load (mm) | peak after (mm) | steady state with the load (mm) | "
-            "steady state of the same run without load (mm) |",
-            "|---|---|---|---|---|",
+            "same run without load (mm) |", "|---|---|---|---|---|",
         ]
         for name, v in push["runs"].items():
             lines.append(f"| {name.replace('_', ' ')} | {_fmt(v['before_push_mm'])} | {_fmt(v['peak_after_push_mm'])} "
-                         f"| {_fmt(v['steady_state_mm'])} | {_fmt(v.get('steady_state_without_load_mm'))} |")
+                         f"| {_fmt(v['steady_state_mm'], 2)} | {_fmt(v.get('steady_state_without_load_mm'), 2)} |")
         if "side_load" in figures:
             lines.append(f"\n![side load]({figures['side_load']})")
         lines.append("")
-    if timing:
-        lines += ["### Cost per sample (estimator + controller; the sample is 33.3 ms)\n",
-                  "| model | median (ms) | worst p95 (ms) | max (ms) | solver fallbacks |", "|---|---|---|---|---|"]
-        for k, v in timing.items():
-            lines.append(f"| {_model_name(k, v['n_lift'])} | {v['median_ms']:.2f} | {v['p95_ms']:.2f} | "
-                         f"{v['max_ms']:.2f} | {v['fallbacks']} |")
-        lines.append("")
+    lines += ["### Cost per sample (filter update + MPC step; the sample is 33.3 ms)\n",
+              "| model | median (us) | worst p95 (us) | max (us) | solver fallbacks |", "|---|---|---|---|---|"]
+    for k, v in by_model.items():
+        lines.append(f"| {_model_name(k, v['n_lift'])} | {v['step_us']:.0f} | {v['step_p95_us']:.0f} | "
+                     f"{v['step_max_us']:.0f} | {v['fallbacks']} |")
+    lines.append("")
     return "\n".join(lines)

@@ -1,0 +1,407 @@
+"""Step 6 of :mod:`koopmpc.reproduce`: the closed loop on the simulated arm (beyond the paper).
+
+Every model of the reproduction (full and reduced, every method) runs with the same
+:class:`~koopmpc.control.KoopmanController` defaults (:func:`~koopmpc.experiments.closed_loop.arm_controller`)
+beside the paper's open-loop LQR plans; an ablation shows what each ingredient contributes, a
+second table what bounds the remaining error (the same runs with one imperfection of the arm
+switched off at a time, and the best any constant command reaches); a moving target with and
+without reference preview; a side load. Why these settings: ``docs/closed_loop.md``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.estimation.noise import NoiseModel, noise_model
+from koopmpc.experiments.closed_loop import (
+    ARM_VALVE_PLAY,
+    DEFAULT_DROPOUT,
+    ArmSpec,
+    ClosedLoopRun,
+    Push,
+    arm_controller,
+    replay_open_loop,
+    rotating_trajectory,
+    run_open_loop_lqr,
+    run_pose_controller,
+    run_tracking_open_loop,
+    side_load,
+)
+
+__all__ = ["run_closed_loop_study"]
+
+#: Offset from the reproduction seed to the seed of the experiments' arm (the pose study's).
+ARM_SEED_OFFSET = 101
+#: Command weights (per duty^2) at which the open loop is also run, besides the pose study's.
+OPEN_LOOP_R_SENSITIVITY = (1e3, 1e5)
+#: A constant side load on the tip (N): a quarter of the tip's weight.
+SIDE_LOAD_MAGNITUDE_N = 0.1
+#: The previous recipe (before the play model and the rate-weighted form), for the ablation.
+PREVIOUS_WEIGHTS = {"R": 3e5, "S": 1e5, "valve_play": 0.0}
+
+
+@dataclass(frozen=True)
+class _Case:
+    """One closed-loop configuration: controller keywords that differ from the defaults."""
+
+    name: str
+    model_key: str
+    options: tuple[tuple[str, Any], ...] = ()
+    arm_overrides: tuple[tuple[str, float], ...] = ()
+    perfect_markers: bool = False
+
+
+@dataclass(frozen=True)
+class _PoseTask:
+    """A case on every (arm, pose), plus the open-loop plans replayed on the same arms (picklable)."""
+
+    case: _Case
+    model: Any
+    noise: NoiseModel
+    rest_y: np.ndarray
+    poses: tuple[Any, ...]
+    arms: tuple[ArmSpec, ...]
+    seconds: float
+    plans: tuple[tuple[str, np.ndarray], ...] = ()
+    lqr_R: float = 10.0
+    open_loop: bool = False
+    extra_R: tuple[float, ...] = ()
+    light: bool = False
+
+
+def _light(run: ClosedLoopRun) -> ClosedLoopRun:
+    """Drop the marker arrays (ablation runs only report numbers)."""
+    empty = np.zeros((0, run.y.shape[1] if run.y.ndim == 2 else 0))
+    return dataclasses.replace(run, y=empty, y_true=empty, disturbance=None,
+                               y_ref=run.y_ref if run.y_ref.ndim == 1 else run.y_ref[-1])
+
+
+def _arms_for(case: _Case, arms: Sequence[ArmSpec]) -> list[ArmSpec]:
+    out = []
+    for a in arms:
+        a = dataclasses.replace(a, overrides=a.overrides + case.arm_overrides)
+        if case.perfect_markers:
+            a = dataclasses.replace(a, marker_noise_mm=0.0, dropout=0.0)
+        out.append(a)
+    return out
+
+
+def _run_pose_task(task: _PoseTask) -> list[ClosedLoopRun]:
+    """Every (arm, pose) of one case with one controller (worker function)."""
+    from koopmpc.experiments.poses import make_lqr
+
+    case, model = task.case, task.model
+    ctrl = arm_controller(model, task.noise, rest_output=task.rest_y, **dict(case.options))
+    runs = []
+    for arm in _arms_for(case, task.arms):
+        for pose in task.poses:
+            run = run_pose_controller(ctrl, arm, pose, task.seconds, name=case.name, model_label=case.model_key)
+            run.info["seed"] = arm.seed
+            runs.append(_light(run) if task.light else run)
+    h = model.observables.history_length
+    if task.open_loop:
+        plans, lqr = dict(task.plans), None
+        for arm in task.arms:
+            for pose in task.poses:
+                if pose.name in plans:
+                    run = replay_open_loop(plans[pose.name], arm, pose, warmup_steps=h - 1,
+                                           model_label=case.model_key, n_lift=int(np.asarray(model.A).shape[0]))
+                else:
+                    lqr = lqr or make_lqr(model, R=task.lqr_R)
+                    run = run_open_loop_lqr(model, arm, pose, task.seconds, controller=lqr, rest_output=task.rest_y,
+                                            model_label=case.model_key)
+                run.info["seed"] = arm.seed
+                runs.append(run)
+    for R in task.extra_R:  # the open loop's sensitivity to its command weight
+        lqr = make_lqr(model, R=R)
+        for arm in task.arms:
+            for pose in task.poses:
+                run = run_open_loop_lqr(model, arm, pose, task.seconds, controller=lqr, rest_output=task.rest_y,
+                                        model_label=case.model_key)
+                run.name = f"open_loop_lqr_R={R:g}"
+                runs.append(run)
+    return runs
+
+
+@dataclass(frozen=True)
+class _TrackingTask:
+    """The moving-target experiment (picklable)."""
+
+    models: tuple[tuple[str, Any, NoiseModel], ...]
+    rest_y: np.ndarray
+    arms: tuple[ArmSpec, ...]
+    seconds: float
+    period_s: float
+    lqr_R: float
+    extra_R: tuple[float, ...] = ()
+
+
+def _run_tracking_task(task: _TrackingTask) -> dict[str, Any]:
+    from koopmpc.experiments.poses import pose_error_mm
+
+    traj, u_ff = rotating_trajectory(task.seconds, period_s=task.period_s)
+    seconds = (traj.shape[0] - 1) / 30.0
+    runs: list[ClosedLoopRun] = []
+    for key, model, noise in task.models:
+        ctrl = arm_controller(model, noise, rest_output=task.rest_y)
+        for arm in task.arms:
+            for preview, name in ((True, "closed_loop_mpc"), (False, "closed_loop_mpc_no_preview")):
+                if not preview and key != task.models[0][0]:
+                    continue
+                run = run_pose_controller(ctrl, arm, traj, seconds, preview=preview, name=name, model_label=key)
+                run.pose, run.info["preview"] = "trajectory", preview
+                runs.append(run)
+            if key == task.models[0][0]:
+                for R in (task.lqr_R, *task.extra_R):
+                    run = run_tracking_open_loop(model, arm, traj, R=R, rest_output=task.rest_y, model_label=key)
+                    run.name = "open_loop_lqr" if R == task.lqr_R else f"open_loop_lqr_R={R:g}"
+                    runs.append(run)
+                runs.append(run_tracking_open_loop(model, arm, traj, U=u_ff, name="feed_forward", model_label=key))
+    for r in runs:
+        r.error_mm = pose_error_mm(r.y_true, traj)
+    return {"trajectory": traj, "runs": runs}
+
+
+@dataclass(frozen=True)
+class _PushTask:
+    """The side-load experiment (picklable)."""
+
+    model: Any
+    noise: NoiseModel
+    rest_y: np.ndarray
+    pose: Any
+    arm: ArmSpec
+    seconds: float
+    plan: np.ndarray | None
+    lqr_R: float
+
+
+def _run_push_task(task: _PushTask) -> list[ClosedLoopRun]:
+    model = task.model
+    runs = []
+    for name, options in (("closed_loop_mpc", {}), ("closed_loop_mpc_no_offset_free", {"offset_free": False})):
+        ctrl = arm_controller(model, task.noise, rest_output=task.rest_y, **options)
+        runs.append(run_pose_controller(ctrl, task.arm, task.pose, task.seconds, name=name))
+    h = model.observables.history_length
+    if task.plan is not None:
+        runs.append(replay_open_loop(task.plan, task.arm, task.pose, warmup_steps=h - 1))
+    else:
+        runs.append(run_open_loop_lqr(model, task.arm, task.pose, task.seconds, R=task.lqr_R, rest_output=task.rest_y))
+    for r in runs:
+        r.info["force_N"] = list(task.arm.push.force_N) if task.arm.push else []
+    return runs
+
+
+@dataclass(frozen=True)
+class _FloorTask:
+    """The best a constant command reaches on the clean arm (reachability of the pose)."""
+
+    pose: Any
+    arm: ArmSpec
+    max_evaluations: int = 80
+
+
+def _run_floor_task(task: _FloorTask) -> dict[str, Any]:
+    from scipy.optimize import minimize
+
+    from koopmpc.datasets import settled_pose
+    from koopmpc.experiments.poses import pose_error_mm
+    from koopmpc.plants.helical_arm import HelicalArm
+
+    params = task.arm.parameters().replace(valve_play=0.0, supply_std_kpa=0.0, creep=0.0)
+
+    def error(u: np.ndarray) -> float:
+        arm = HelicalArm(seed=task.arm.seed, marker_noise_mm=0.0, params=params)
+        y = settled_pose(arm, np.clip(u, 0.3, 0.85), settle_s=8.0).markers_mm.reshape(1, -1)
+        return float(pose_error_mm(y, task.pose.y_ref)[0])
+
+    u_pose = getattr(task.pose, "u", None)
+    u0 = np.clip(np.asarray([0.5, 0.5, 0.5] if u_pose is None else u_pose, dtype=float), 0.3, 0.85)
+    res = minimize(error, u0, method="Nelder-Mead",
+                   options={"xatol": 1e-4, "fatol": 1e-3, "maxfev": task.max_evaluations})
+    return {"pose": task.pose.name, "arm": task.arm.label, "floor_mm": float(res.fun),
+            "u": [float(v) for v in np.clip(res.x, 0.3, 0.85)]}
+
+
+def _run_any(task: Any) -> Any:
+    """Dispatch for the executor (one top-level function for every kind of task)."""
+    for kind, fn in ((_PoseTask, _run_pose_task), (_TrackingTask, _run_tracking_task), (_PushTask, _run_push_task),
+                     (_FloorTask, _run_floor_task)):
+        if isinstance(task, kind):
+            return fn(task)
+    raise KoopmpcError(f"unknown task {type(task).__name__}")
+
+
+def _ablation_cases() -> list[_Case]:
+    """What each ingredient contributes (full model), one change at a time from the final recipe."""
+    prev = tuple(PREVIOUS_WEIGHTS.items())
+    return [
+        _Case("previous recipe (R = 3e5, S = 1e5, no play model)", "full", prev),
+        _Case("previous weights + play inverse", "full", (("R", 3e5), ("S", 1e5))),
+        _Case("final without the play inverse", "full", (("valve_play", 0.0),)),
+        _Case("final without offset-free estimation", "full", (("offset_free", False),)),
+        _Case("final with a slow disturbance (1e-3 mm^2/sample)", "full", (("disturbance_noise", 1e-3),)),
+        _Case("final with S = 1e5", "full", (("S", 1e5),)),
+        _Case("final with R = 0 (rate weight only)", "full", (("R", 0.0),)),
+        _Case("final (defaults + the valves' play)", "full"),
+    ]
+
+
+def _bound_cases() -> list[_Case]:
+    """The final recipe on the arm with one imperfection switched off at a time."""
+    return [
+        _Case("as is (play, supply fluctuation, creep, 0.1 mm noise, 10% lost)", "full"),
+        _Case("valve play off", "full", arm_overrides=(("valve_play", 0.0),)),
+        _Case("steady supply", "full", arm_overrides=(("supply_std_kpa", 0.0),)),
+        _Case("no creep", "full", arm_overrides=(("creep", 0.0),)),
+        _Case("noise-free markers, none lost", "full", perfect_markers=True),
+        _Case("clean arm (no play, steady supply, no creep)", "full",
+              arm_overrides=(("valve_play", 0.0), ("supply_std_kpa", 0.0), ("creep", 0.0))),
+        _Case("clean arm and perfect markers", "full",
+              arm_overrides=(("valve_play", 0.0), ("supply_std_kpa", 0.0), ("creep", 0.0)), perfect_markers=True),
+    ]
+
+
+@dataclass
+class StudyContext:
+    """The parts of :mod:`koopmpc.reproduce`'s context the study uses (for running it on its own).
+
+    Attributes
+    ----------
+    config : ReproduceConfig
+    out : Path
+    executor : Executor or None
+    data : dict of str to Dataset
+        ``"verify"`` (and ``"train"``).
+    models : dict of str to KoopmanModel
+        ``"full"`` and the reduced models.
+    shared : dict
+        Filled by earlier steps (``"poses"``, ``"lqr_plans"``, ``"lqr_settings"``).
+    figures : dict of str to str
+    """
+
+    config: Any
+    out: Path
+    executor: Any = None
+    data: dict[str, Any] = field(default_factory=dict)
+    models: dict[str, Any] = field(default_factory=dict)
+    shared: dict[str, Any] = field(default_factory=dict)
+    figures: dict[str, str] = field(default_factory=dict)
+
+    def figure(self, key: str, path: Path) -> str:
+        """Register a figure; returns its path relative to :attr:`out`."""
+        rel = str(Path(path).relative_to(self.out))
+        self.figures[key] = rel
+        return rel
+
+
+def _seeded_arms(nominal: ArmSpec, mismatched: ArmSpec, seeds: Sequence[int]) -> tuple[ArmSpec, ...]:
+    return tuple(spec for s in seeds for spec in (dataclasses.replace(nominal, seed=s),
+                                                   dataclasses.replace(mismatched, seed=s)))
+
+
+def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
+    """Step 6 of :mod:`koopmpc.reproduce`: the :class:`~koopmpc.control.KoopmanController` on the simulated arm.
+
+    Uses ``ctx.config`` (``seed``, ``control_seconds``, ``quick_mode``, ``marker_noise_mm``),
+    ``ctx.data["verify"]`` (the controller's noise model), every model of ``ctx.models`` (the
+    same controller defaults for all), ``ctx.shared`` from the open-loop pose study (``"poses"``,
+    ``"lqr_plans"``, ``"lqr_settings"``; computed here when missing), ``ctx.out``, ``ctx.figure``
+    and ``ctx.executor``. Leaves ``ctx.shared["closed_loop_by_model"]`` = ``{key: {"n_lift",
+    "steady_state_mm", "rms_mm", "step_us"}}`` (means over poses and arms; median cost per sample).
+
+    Quick mode: the full model only, short runs, no ablation, no bounds table, no animation.
+
+    Returns
+    -------
+    dict
+        ``{"poses": ..., "bounds_violations": int, "report": markdown, "extra": {...}}``.
+    """
+    from koopmpc.experiments.closed_loop_report import summarize_and_report
+    from koopmpc.experiments.poses import DEFAULT_R_PER_DUTY2 as LQR_R
+    from koopmpc.experiments.poses import choose_poses, reduced_model_keys
+
+    t_start = time.perf_counter()
+    c = ctx.config
+    quick = bool(getattr(c, "quick_mode", False))
+    out = Path(ctx.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds = float(c.control_seconds)
+    noise_mm = float(getattr(c, "marker_noise_mm", 0.1))
+    arm_seed = int(c.seed) + ARM_SEED_OFFSET
+    nominal = ArmSpec(seed=arm_seed, marker_noise_mm=noise_mm)
+    mismatched = ArmSpec.mismatched(seed=arm_seed, marker_noise_mm=noise_mm)
+    rest_probe = nominal()
+    rest_probe.reset()
+    rest_y = np.asarray(rest_probe.markers_mm, dtype=float)
+
+    poses = ctx.shared.get("poses") or choose_poses(ctx.data["verify"], seed=int(c.seed), rest_y=rest_y)
+    lqr_R = float((ctx.shared.get("lqr_settings") or {}).get("R", LQR_R))
+    plans_all = ctx.shared.get("lqr_plans") or {}
+    keys = reduced_model_keys(ctx.models, getattr(c, "mode_counts", ()))
+    keys = ["full"] if quick else keys
+    verify = ctx.data["verify"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        noises = {k: noise_model(ctx.models[k], verify) for k in keys}
+    pose_list = tuple(poses.values())
+    arms = (nominal, mismatched)
+
+    tasks: list[Any] = []
+    for k in keys:
+        plans = tuple((p, np.asarray(plans_all[p][k])) for p in poses if p in plans_all and k in plans_all[p]
+                      and np.asarray(plans_all[p][k]).shape[0] == round(seconds * 30))
+        tasks.append(_PoseTask(_Case("closed_loop_mpc", k), ctx.models[k], noises[k], rest_y, pose_list, arms,
+                               seconds, plans=plans, lqr_R=lqr_R, open_loop=True,
+                               extra_R=() if quick or k != "full" else
+                               tuple(R for R in OPEN_LOOP_R_SENSITIVITY if R != lqr_R)))
+    n_main = len(tasks)
+    seeds = (arm_seed, arm_seed + 1, arm_seed + 2)
+    ablation = [] if quick else _ablation_cases()
+    bounds = [] if quick else _bound_cases()
+    for case in ablation + bounds:
+        tasks.append(_PoseTask(case, ctx.models[case.model_key], noises[case.model_key], rest_y, pose_list,
+                               _seeded_arms(nominal, mismatched, seeds), seconds, light=True))
+    track_keys = ["full"]
+    tasks.append(_TrackingTask(tuple((k, ctx.models[k], noises[k]) for k in track_keys), rest_y,
+                               (nominal,) if quick else arms, seconds if quick else max(24.0, seconds), 12.0,
+                               lqr_R, extra_R=() if quick else tuple(R for R in OPEN_LOOP_R_SENSITIVITY if R != lqr_R)))
+    push_pose = poses.get("static", pose_list[0])
+    push_start = 3.0 if quick else 10.0
+    push_plan = plans_all.get(push_pose.name, {}).get("full")
+    load = side_load(rest_y, push_pose.y_ref, SIDE_LOAD_MAGNITUDE_N)
+    tasks.append(_PushTask(ctx.models["full"], noises["full"], rest_y, push_pose,
+                           dataclasses.replace(nominal, push=Push(load, push_start)), seconds,
+                           None if push_plan is None else np.asarray(push_plan), lqr_R))
+    floors = [] if quick else [_FloorTask(p, a) for a in arms for p in pose_list]
+    tasks += floors
+
+    if quick or ctx.executor is None:
+        outcomes = [_run_any(t) for t in tasks]
+    else:
+        outcomes = ctx.executor.map(_run_any, tasks, desc="closed-loop MPC")
+    i = n_main
+    main_runs = [r for o in outcomes[:n_main] for r in o]
+    ablation_runs = {case.name: o for case, o in zip(ablation, outcomes[i:i + len(ablation)])}
+    i += len(ablation)
+    bound_runs = {case.name: o for case, o in zip(bounds, outcomes[i:i + len(bounds)])}
+    i += len(bounds)
+    tracking, push_runs = outcomes[i], outcomes[i + 1]
+    floor_rows = outcomes[i + 2:]
+    settings = {
+        "arm_seed": arm_seed, "seconds": seconds, "marker_noise_mm": noise_mm, "dropout": DEFAULT_DROPOUT,
+        "open_loop_R_per_duty2": lqr_R, "valve_play": ARM_VALVE_PLAY, "seeds": list(seeds),
+        "reconstruction_rms_mm": {k: n.reconstruction_rms_mm for k, n in noises.items()},
+        "runtime_s": time.perf_counter() - t_start,
+    }
+    return summarize_and_report(ctx, out, poses, keys, main_runs, ablation_runs, bound_runs, tracking, push_runs,
+                                push_start, load, floor_rows, settings, quick)
