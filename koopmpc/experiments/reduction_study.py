@@ -267,14 +267,7 @@ def run_tradeoff(ctx: Any) -> dict[str, Any]:
                      "closed_loop_mm": _closed_loop_number(entry, "steady_state_mm"),
                      "closed_loop_rms_mm": _closed_loop_number(entry, "rms_mm"),
                      "step_us": _closed_loop_number(entry, "step_us")})
-    # the full model as the right end of every method's line
-    full = next((r for r in rows if r["key"] == "full"), None)
-    drawn = list(rows)
-    if full is not None:
-        for m in {r["method"] for r in rows if r["key"] != "full"}:
-            drawn.append({**full, "method": m})
-        drawn = [r for r in drawn if r["method"] != "full"]
-    path = plot_tradeoff(drawn, Path(ctx.out) / "reduction_tradeoff.png",
+    path = plot_tradeoff(rows, Path(ctx.out) / "reduction_tradeoff.png",
                          title="Model size: one-step and closed-loop error, controller cost")
     fig = ctx.figure("reduction_tradeoff", path)
     (Path(ctx.out) / "reduction_tradeoff.json").write_text(json.dumps(rows, indent=2, default=float))

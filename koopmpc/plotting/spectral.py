@@ -285,7 +285,8 @@ def plot_tradeoff(
     Parameters
     ----------
     rows : sequence of mapping
-        One per model: ``method`` (line label, e.g. ``"modes (paper)"``, ``"full"``), ``n_lift``,
+        One per model: ``method`` (line label, e.g. ``"modes (paper)"``; ``"full"`` is drawn in
+        black with its own markers), ``n_lift``,
         ``one_step_mm`` and optionally ``closed_loop_mm`` and ``step_us`` (None or absent:
         not drawn).
     path : str or Path
@@ -304,16 +305,19 @@ def plot_tradeoff(
     for i, method in enumerate(methods):
         sel = sorted((r for r in rows if str(r["method"]) == method), key=lambda r: r["n_lift"])
         n = np.array([r["n_lift"] for r in sel], dtype=float)
-        color = "k" if method == "full" else colors[i % len(colors)]
+        full = method == "full"
+        color = "k" if full else colors[i % len(colors)]
+        big = {"markersize": 9} if full else {}
         one = np.array([np.nan if r.get("one_step_mm") is None else r["one_step_mm"] for r in sel], dtype=float)
-        ax.plot(n, one, marker="o", color=color, lw=1.4, label=f"{method}: one-step RMSE")
+        ax.plot(n, one, marker="*" if full else "o", color=color, lw=1.4, label=f"{method}: one-step RMSE", **big)
         cl = np.array([np.nan if r.get("closed_loop_mm") is None else r["closed_loop_mm"] for r in sel], dtype=float)
         if np.isfinite(cl).any():
             any_cl = True
-            ax.plot(n, cl, marker="s", color=color, lw=1.2, ls="--", label=f"{method}: closed-loop steady state")
+            ax.plot(n, cl, marker="P" if full else "s", color=color, lw=1.2, ls="--",
+                    label=f"{method}: closed-loop steady state", **big)
         cost = np.array([np.nan if r.get("step_us") is None else r["step_us"] for r in sel], dtype=float)
         if np.isfinite(cost).any():
-            twin.plot(n, cost, marker="x", color=color, lw=0.8, ls=":", alpha=0.8)
+            twin.plot(n, cost, marker="x", color=color, lw=0.8, ls=":", alpha=0.8, **big)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("model states n")
