@@ -81,6 +81,10 @@ def test_fold_subtraction_with_lost_readings():
         refits = [cand.fit(train) for train in fold_training_data(data, 3)]
     for sub, ref in zip(cross_validation_models(data, cand, folds=3, max_lag=4), refits):
         np.testing.assert_allclose(np.hstack([sub.A, sub.B]), np.hstack([ref.A, ref.B]), atol=1e-10)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        result = select(data, [cand, Delays(4, input_delays=4)], horizon=10, folds=3, progress=False)
+    assert all(np.isfinite(r["score"]) and r["status"] == "ok" for r in result.table)
 
 
 def test_scores_are_the_prediction_errors_of_the_fold_models():
