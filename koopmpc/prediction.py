@@ -7,14 +7,16 @@ data: from every (or every ``stride``-th) start ``t0`` of every episode the stat
 lifted from the measured history, propagated with the *recorded* inputs ``u_t0 ..
 u_t0+h-1`` only, and ``C z`` is compared with the measured ``y_t0+h`` for each horizon ``h``.
 
-All starts are propagated at once. Two equivalent evaluations are used, whichever costs fewer
-operations:
+All starts are propagated at once, by one of three equivalent evaluations:
 
-* *shift propagation*: rows of ``[A B]`` that copy one entry (the delay blocks of
-  :class:`~koopmpc.observables.Delays` models) are gathers, only the other rows are a product,
-  ``O(S H (n_unknown (n + m) + p n))`` for ``S`` starts;
-* *Markov parameters*: ``y_t0+h = C A^h z_t0 + sum_j C A^(h-1-j) B u_t0+j`` with ``C A^k``
-  computed once, ``O(H p n^2 + S H n p)``, which wins for dense ``A`` when ``S > p``.
+* *ARX recursion* for a :class:`~koopmpc.observables.Delays` model fitted with its shift
+  structure: its first ``p`` rows of ``[A B]`` applied to a sliding window of a buffer that holds
+  the measured history and the predictions so far, ``O(S H p ((d + 1) p + (d_u + 1) m))`` for
+  ``S`` starts, nothing lifted or gathered;
+* otherwise, whichever costs fewer operations: *shift propagation* (rows of ``[A B]`` that copy
+  one entry are gathers, only the others are a product, ``O(S H n_unknown (n + m))``) or
+  *Markov parameters* (``y_t0+h = C A^h z_t0 + sum_j C A^(h-1-j) B u_t0+j`` with ``C A^k``
+  computed once, ``O(H p n^2 + S H n p)``, which wins for a dense ``A`` when ``S > p``).
 """
 
 from __future__ import annotations
