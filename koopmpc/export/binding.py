@@ -121,6 +121,8 @@ class CController:
         lib.kmpc_step_preview.argtypes = [ptr, ptr, ptr, ptr]
         lib.kmpc_set_max_iter.argtypes = [ptr, ctypes.c_int]
         lib.kmpc_set_max_iter.restype = None
+        lib.kmpc_get_status.argtypes = [ptr]
+        lib.kmpc_get_status.restype = ptr
         lib.kmpc_state.argtypes = [ptr]
         lib.kmpc_state.restype = ptr
         lib.kmpc_replay.argtypes = [ptr, ptr, ptr, ctypes.c_int, ptr, ptr, ptr]
@@ -129,7 +131,6 @@ class CController:
         self._ws = np.zeros(self.workspace_bytes // 8 + 8)  # 8-byte aligned
         self._c = self._ws.ctypes.data
         lib.kmpc_init(self._c)
-        self._status_offset = self.workspace_bytes - ctypes.sizeof(_Status)  # the struct's last member
         s = self.sizes
         self.n_lift, self.horizon, self._p, self._m = s["N"], s["HOR"], s["P"], s["M"]
         self.input_map = InputMap(meta["lower"], meta["upper"], plant_matrix=meta["plant_matrix"],
@@ -147,7 +148,7 @@ class CController:
         return np.ascontiguousarray(arr, dtype=self._dtype)
 
     def _raw_status(self) -> _Status:
-        return _Status.from_address(self._c + self._status_offset)
+        return _Status.from_address(self._lib.kmpc_get_status(self._c))
 
     def reset(self, y_history: Any, u_history: Any = None, *, u_held: Any = None) -> None:
         """As :meth:`koopmpc.control.KoopmanController.reset`."""

@@ -59,6 +59,8 @@ void kmpc_set_max_iter(kmpc_t *c, int max_iter)
 
 const kmpc_real *kmpc_state(const kmpc_t *c) { return c->x; }
 
+const kmpc_status_t *kmpc_get_status(const kmpc_t *c) { return &c->status; }
+
 void kmpc_plant_inputs(const kmpc_real *u, kmpc_real *plant)
 {
     int i, j;

@@ -89,6 +89,8 @@ int kmpc_step_preview(kmpc_t *c, const kmpc_real *y, const kmpc_real *Y_ref, kmp
 void kmpc_plant_inputs(const kmpc_real *u, kmpc_real *plant);
 /* Iteration budget of the QP solver per step (0: every solve fails, for testing the fallback). */
 void kmpc_set_max_iter(kmpc_t *c, int max_iter);
+/* What the last step did. */
+const kmpc_status_t *kmpc_get_status(const kmpc_t *c);
 /* The lifted state estimate z (KMPC_N) and the disturbance (KMPC_ND). */
 const kmpc_real *kmpc_state(const kmpc_t *c);
 /* Bytes of the constant data and of one kmpc_t. */

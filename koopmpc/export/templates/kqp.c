@@ -105,17 +105,18 @@ static void compute_d(kqp_t *s, int c, int side)
         for (j = 0; j < nv; ++j) d[j] = -d[j];
 }
 
-/* z = J2 d2 (columns nact..nv-1), r = R^-1 d1 */
+/* after rotate_d: z = J2 d2 = d[k] J[:, k] (the only nonzero entry of d2), r = R^-1 d1 */
 static void directions(kqp_t *s)
 {
     int nv = s->nv, k = s->nact, i, j;
     kqp_real *z = s->z, *r = s->r, *d = s->d;
-    const kqp_real *J = s->J, *R = s->R;
-    for (i = 0; i < nv; ++i) z[i] = 0;
-    for (j = k; j < nv; ++j) {
-        const kqp_real *col = J + (size_t)j * nv;
-        kqp_real dj = d[j];
-        for (i = 0; i < nv; ++i) z[i] += dj * col[i];
+    const kqp_real *R = s->R;
+    if (k < nv) {
+        const kqp_real *col = s->J + (size_t)k * nv;
+        kqp_real dk = d[k];
+        for (i = 0; i < nv; ++i) z[i] = dk * col[i];
+    } else {
+        for (i = 0; i < nv; ++i) z[i] = 0;
     }
     for (i = k - 1; i >= 0; --i) {
         kqp_real t = d[i];
@@ -147,11 +148,13 @@ static void rotate_cols(kqp_real *a, kqp_real *b, int n, kqp_real c, kqp_real sn
     }
 }
 
-/* append constraint (c, side) with d = J' n already computed */
-static int add_constraint(kqp_t *s, int c, int side, kqp_real mult)
+/* rotate the columns nact.. of J so that d = J' n has a single nonzero entry d[nact] past the
+ * active part (J2's span, the null space of the active normals, is unchanged: harmless even when
+ * the constraint is not added) */
+static void rotate_d(kqp_t *s)
 {
     int nv = s->nv, k = s->nact, j;
-    kqp_real *d = s->d, *J = s->J, *R = s->R;
+    kqp_real *d = s->d, *J = s->J;
     for (j = nv - 1; j > k; --j) {
         kqp_real h, cs, sn;
         if (!givens(d[j - 1], d[j], &h, &cs, &sn)) {
@@ -162,13 +165,27 @@ static int add_constraint(kqp_t *s, int c, int side, kqp_real mult)
         d[j] = 0;
         rotate_cols(J + (size_t)(j - 1) * nv, J + (size_t)j * nv, nv, cs, sn);
     }
-    if (KQP_FABS(d[k]) <= KQP_EPS) return 0; /* dependent: should not happen after a full step */
+}
+
+/* append constraint (c, side) whose d has been rotated (rotate_d); 0 if it depends on the active ones */
+static int append_constraint(kqp_t *s, int c, int side, kqp_real mult)
+{
+    int nv = s->nv, k = s->nact, j;
+    kqp_real *d = s->d, *R = s->R;
+    if (k >= nv || KQP_FABS(d[k]) <= KQP_EPS) return 0;
     for (j = 0; j <= k; ++j) R[j + (size_t)k * nv] = d[j];
     s->act[k] = 2 * c + side;
     s->u[k] = mult;
     s->pos[c] = k;
     s->nact = k + 1;
     return 1;
+}
+
+/* append constraint (c, side) with d = J' n already computed */
+static int add_constraint(kqp_t *s, int c, int side, kqp_real mult)
+{
+    rotate_d(s);
+    return append_constraint(s, c, side, mult);
 }
 
 /* remove the active constraint at position l */
@@ -329,6 +346,7 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                 int k = s->nact, l = -1;
                 kqp_real t1 = KQP_INF, t2 = KQP_INF, t, zn = 0, dn = 0;
                 compute_d(s, p, ps);
+                rotate_d(s);
                 directions(s);
                 for (i = 0; i < k; ++i)
                     if (s->r[i] > KQP_EPS) {
@@ -339,7 +357,7 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                         }
                     }
                 for (i = 0; i < nv; ++i) dn += s->d[i] * s->d[i];
-                for (i = k; i < nv; ++i) zn += s->d[i] * s->d[i];
+                if (k < nv) zn = s->d[k] * s->d[k];
                 sp = dot_n(s, p, ps, x) - bound_of(s, p, ps, lb, ub, rl, ru);
                 if (zn > KQP_EPS * dn) t2 = -sp / zn;
                 t = t1 < t2 ? t1 : t2;
@@ -359,7 +377,7 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                 for (i = 0; i < k; ++i) s->u[i] -= t * s->r[i];
                 up += t;
                 if (t == t2) {
-                    if (!add_constraint(s, p, ps, up)) {
+                    if (!append_constraint(s, p, ps, up)) {
                         s->status = KQP_INFEASIBLE;
                         kqp_cold(s);
                         return s->status;
