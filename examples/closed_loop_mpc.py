@@ -22,7 +22,7 @@ from pathlib import Path
 
 from koopmpc.datasets import paper_dataset
 from koopmpc.errors import NumericalWarning
-from koopmpc.experiments.closed_loop import StudyContext, run_closed_loop_study
+from koopmpc.experiments.closed_loop_study import StudyContext, run_closed_loop_study
 from koopmpc.experiments.observables_study import add_marker_noise
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays

@@ -1,11 +1,10 @@
-"""Embed the Koopman MPC + lifted Kalman filter in your own 30 Hz loop.
+"""Embed the KoopmanController (lifted Kalman filter + MPC) in your own 30 Hz loop.
 
 What a lab's control computer runs every sample (33.3 ms)::
 
-    y = hardware.read_markers()                       # 45 marker coordinates, mm (NaN = lost)
-    z = kf.update(y, u)                                # filter: predict with the last command, correct
-    u = mpc.step(z, y_ref, disturbance=kf.disturbance) # constrained MPC on the lifted model
-    hardware.send_valves(input_map.plant_inputs(u))   # inlets u, exhausts 1 - u
+    y = hardware.read_markers()                        # 45 marker coordinates, mm (NaN = lost)
+    u = ctrl.step(y, y_ref)                            # filter update + constrained MPC
+    hardware.send_valves(ctrl.input_map.plant_inputs(u))  # inlets u, exhausts 1 - u
 
 Only the core install is needed for this loop (numpy, scipy, the QP solvers): the simulated arm
 below stands in for the hardware and is the only part that needs MuJoCo. Replace
@@ -25,10 +24,10 @@ import warnings
 
 import numpy as np
 
-from koopmpc.control import InputMap
+from koopmpc.control import InputMap, KoopmanController
 from koopmpc.data import Dataset
 from koopmpc.errors import NumericalWarning
-from koopmpc.experiments.closed_loop import ArmSpec, make_controller, make_estimator, noise_model
+from koopmpc.experiments.closed_loop import ArmSpec
 from koopmpc.model import KoopmanModel
 
 SAMPLE_S = 1.0 / 30.0
@@ -78,32 +77,28 @@ def fit_demo_model(quick: bool, seed: int) -> tuple[KoopmanModel, Dataset]:
 def run(model: KoopmanModel, verify: Dataset, hardware: SimulatedHardware, y_ref: np.ndarray, seconds: float,
         *, paced: bool) -> dict[str, float]:
     """The 30 Hz loop; returns timing and the final error."""
-    input_map = InputMap.valves()
-    mpc = make_controller(model, input_map=input_map)
-
     # start at rest: hold the lowest command while the delay window fills with real samples
+    input_map = InputMap.valves()
     u = input_map.lower
     history = [hardware.read_markers()]
-    for _ in range(max(model.observables.history_length - 1, 5)):
+    for _ in range(model.observables.history_length - 1):
         hardware.send_valves(input_map.plant_inputs(u))
         history.append(hardware.read_markers())
-    history = np.vstack(history)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a marker lost in every rest frame stays NaN
-        rest = np.nanmean(history, axis=0)
-    kf = make_estimator(model, noise_model(model, verify), rest_output=rest)
-    kf.initialize_from_history(history, u[None, :])
-    mpc.reset(u_prev=u)
+        rest = np.nanmean(np.vstack(history), axis=0)
+    # the valves' play (0.04 duty) is a property of the hardware, measured once
+    ctrl = KoopmanController(model, verify, input_map=input_map, rest_output=rest, valve_play=0.04)
+    ctrl.reset(np.vstack(history[:-1]), u_held=u)  # the samples seen so far; the newest goes to step()
 
     compute_ms, late = [], 0
     next_tick = time.perf_counter()
     for _ in range(round(seconds / SAMPLE_S)):
         t0 = time.perf_counter()
         y = hardware.read_markers()
-        z = kf.update(y, u)                                  # u: the command held since the last sample
-        u = mpc.step(z, y_ref, disturbance=kf.disturbance)   # within [0.3, 0.85] always
+        u = ctrl.step(y, y_ref)                              # within [0.3, 0.85] always
         compute_ms.append(1e3 * (time.perf_counter() - t0))  # filter + MPC (the simulated plant excluded)
-        hardware.send_valves(input_map.plant_inputs(u))      # [u, 1 - u]
+        hardware.send_valves(ctrl.input_map.plant_inputs(u))  # [u, 1 - u]
         if paced:
             next_tick += SAMPLE_S
             wait = next_tick - time.perf_counter()

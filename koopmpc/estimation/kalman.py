@@ -314,6 +314,7 @@ class LiftedKalmanFilter:
             self._PHt = P @ self._H.T
             self._S = _symmetric(self._H @ self._PHt + self._R)
             self._gain_full = np.linalg.solve(self._S, self._PHt.T).T
+            self._S_inv = _symmetric(np.linalg.inv(self._S))
         return self._P_prior_ss
 
     # ------------------------------------------------------------------ properties
@@ -597,8 +598,22 @@ class LiftedKalmanFilter:
             kf.P = _symmetric(kf.P)
             self._innovation[finite] = kf.y[:, 0]
             return
-        innovation = y[finite] - self._H[finite] @ self._x
-        self._x = self._x + self._gain(finite) @ innovation
+        if full:
+            innovation = y - self._H @ self._x
+            self._x = self._x + self._gain_full @ innovation
+        else:
+            lost = ~finite
+            if np.count_nonzero(lost) <= self._p // 2:
+                # few lost: the exact gain of the finite entries from the full gain and S^-1 (block inverse),
+                # K_s e_s = K w - K[:, l] (Sinv_ll^-1 (Sinv w)_l) with w = e on s, 0 on l; no per-pattern solve
+                w = np.where(finite, y - self._H @ self._x, 0.0)
+                Sinv = self._S_inv
+                g = np.linalg.solve(Sinv[np.ix_(lost, lost)], Sinv[lost] @ w)
+                self._x = self._x + self._gain_full @ w - self._gain_full[:, lost] @ g
+                innovation = w[finite]
+            else:
+                innovation = y[finite] - self._H[finite] @ self._x
+                self._x = self._x + self._gain(finite) @ innovation
         self._innovation[finite] = innovation
         self._last_pattern = finite
 
