@@ -168,6 +168,35 @@ def test_reference_preview_along_the_horizon(tmp_path):
         x = A0 @ x + B0 @ u_py
 
 
+def test_input_delays_and_a_start_from_a_command_history(tmp_path):
+    """A model with past inputs in its state (Korda-Mezic): the lift takes the commands held before."""
+    from koopmpc.data import Dataset
+    from koopmpc.fit import fit_hdmd
+
+    rng = np.random.default_rng(4)
+    A0, B0 = np.array([[0.9, 0.1], [0.0, 0.8]]), np.array([[0.3], [0.2]])
+    u = rng.uniform(-1.0, 1.0, (1500, 1))
+    x, Y = np.zeros(2), []
+    for t in range(u.shape[0]):
+        Y.append(x.copy())
+        x = A0 @ x + B0 @ u[t] + 0.01 * rng.standard_normal(2)
+    Y = np.array(Y)
+    model = fit_hdmd(Dataset(Y, u, 0.1), Delays(1, input_delays=2))
+    ctrl = KoopmanController(model, Dataset(Y, u, 0.1), input_map=InputMap.box([-1.0], [1.0]), horizon=10, R=1e-2,
+                             S=1e-2, marker_noise_mm=0.01, du_max=0.2)  # fmt: skip
+    lib = load_c(export_c(ctrl, tmp_path))
+    for c in (ctrl, lib):
+        c.reset(Y[:5], u[:5])
+    x = Y[4]
+    for k in range(60):
+        y = x + 0.01 * rng.standard_normal(2)
+        y[0] = np.nan if k % 5 == 0 else y[0]
+        target = np.array([1.0, 0.5]) if k < 30 else np.array([-1.0, -0.5])
+        u_py, u_c = ctrl.step(y, target), lib.step(y, target)
+        np.testing.assert_allclose(u_c, u_py, atol=TOL)
+        x = A0 @ x + B0 @ u_py
+
+
 def test_library_builds_as_strict_c99_with_make_and_runs_its_example(linear):
     _, _, _, out, _ = linear
     cc = find_compiler()
