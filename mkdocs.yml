@@ -23,6 +23,7 @@ nav:
       - Fit and model: api/model.md
       - Spectral analysis: api/spectral.md
       - Control: api/control.md
+      - Export to C: api/export.md
       - Estimation and loop: api/estimation.md
       - Simulated arm: api/plants.md
 plugins:
