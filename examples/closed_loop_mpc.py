@@ -1,10 +1,11 @@
 """Closed-loop Koopman MPC + lifted Kalman filter on the simulated arm, start to finish.
 
-Simulates the paper's training data (cached), fits the 10-delay HDMD model and its modal
-reductions, then runs the closed-loop study of ``docs/closed_loop.md``: both poses, every model
-size, nominal and mismatched arm, open-loop LQR beside, an ablation, a moving target and a side
-load. Writes ``report.md``, ``closed_loop.json``, ``closed_loop_runs.csv`` and the figures into
-``--out``.
+Simulates the paper's training data (cached), fits the 10-delay HDMD model and its reductions
+(the paper's modes and balanced truncation), then runs the closed-loop study of
+``docs/closed_loop.md`` with the :class:`~koopmpc.control.KoopmanController`: both poses, every
+model, nominal and mismatched arm, open-loop LQR beside, an ablation, what bounds the remaining
+error, a moving target with reference preview and a side load. Writes ``report.md``,
+``closed_loop.json``, ``closed_loop_runs.csv``, the figures and GIFs into ``--out``.
 
     python examples/closed_loop_mpc.py                 # the full study (a few minutes)
     python examples/closed_loop_mpc.py --quick         # 4 minutes of data, one pose, short runs
@@ -56,6 +57,7 @@ def main(argv: list[str] | None = None) -> dict:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 models[str(n_modes)] = reduce(models["full"], n_modes, train, spectrum=spec)
+                models[f"balanced{n_modes}"] = reduce(models["full"], n_modes, train, method="balanced")
     print(f"data and models ready in {time.perf_counter() - t0:.1f} s", flush=True)
 
     executor = None
