@@ -10,7 +10,7 @@ from koopmpc.control.qp import BACKENDS, DAQPSolver, OSQPSolver, QPSolver, make_
 from koopmpc.errors import KoopmpcError
 
 NAMES = sorted(BACKENDS)
-TOL = {"daqp": 1e-8, "osqp": 1e-4, "clarabel": 1e-6, "cvxpy": 1e-6}
+TOL = {"daqp": 1e-8, "osqp": 1e-4, "clarabel": 1e-6, "cvxpy": 1e-6, "kqp": 1e-8}
 
 
 def random_qp(seed: int, nv: int = 12, n_rows: int = 6, equality: bool = True):
