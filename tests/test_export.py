@@ -349,3 +349,19 @@ def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, recor
         record_property(f"float_build_max_abs_du_{which}", float_error)
         print(f"{which}: float build max |du| = {float_error:.2e}")
         assert np.isfinite(float_error)
+
+
+@pytest.mark.sim
+def test_cli_export_writes_the_library_and_refuses_to_overwrite(arm, tmp_path, capsys):
+    from koopmpc.cli import main
+
+    model_path, data_path = tmp_path / "model.npz", tmp_path / "verify.npz"
+    arm["models"]["full"].save(model_path)
+    arm["verify"].save(data_path)
+    out = tmp_path / "c"
+    args = ["export", str(model_path), "--data", str(data_path), "--out", str(out), "--horizon", "10", "--no-build"]
+    assert main(args) == 0
+    assert (out / "kmpc.h").is_file() and (out / "kmpc_data.c").is_file() and (out / "Makefile").is_file()
+    assert "#define KMPC_HOR 10" in (out / "kmpc_data.h").read_text()
+    assert main(args) == 2  # the files exist now: --force is needed
+    assert "--force" in capsys.readouterr().err
