@@ -194,3 +194,18 @@ def test_a_push_moves_the_tip():
                               warmup_steps=0)
     np.testing.assert_allclose(still.y_true[0], pushed.y_true[0])
     assert pushed.y_true[-1, -3] - still.y_true[-1, -3] > 5.0  # the tip went along +x (mm)
+
+
+def test_animation_writes_a_small_gif(tmp_path):
+    from types import SimpleNamespace
+
+    from koopmpc.plotting.animation import animate_runs
+
+    t = np.arange(5) / 30.0
+    y = np.tile(np.linspace(-500.0, -100.0, 45), (5, 1)) + t[:, None]
+    run = SimpleNamespace(t=t, y_true=y, error_mm=np.linspace(5.0, 1.0, 5))
+    path = animate_runs({"a": run, "b": run}, tmp_path / "x.gif", target=y[-1], frames=3)
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.format == "GIF" and im.n_frames == 3
