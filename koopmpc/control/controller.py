@@ -432,12 +432,9 @@ class KoopmanController:
         content["config"] = np.array(json.dumps(config))
         content["format"] = np.array(CONTROLLER_FORMAT)
         content["format_version"] = np.array(CONTROLLER_FORMAT_VERSION)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **content)
-        tmp.replace(path)  # never a half-written file under the final name
-        return path
+        from koopmpc.files import savez_atomic
+
+        return savez_atomic(path, **content)  # never a half-written file under the final name
 
     @classmethod
     def load(cls, path: str | Path, *, model: Any = None) -> KoopmanController:

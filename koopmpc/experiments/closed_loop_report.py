@@ -375,13 +375,14 @@ def _report(
         if key in figures:
             lines.append(f"![{key}]({figures[key]})\n")
     if ablation:
-        lines += ["### What each ingredient contributes (full model; mean ± std over three arm seeds)\n",
+        lines += [f"### What each ingredient contributes (full model; mean ± std over arm seeds "
+                  f"{', '.join(str(x) for x in settings['seeds'])})\n",
                   "Steady-state error (mm), RMS over the run in brackets; one change at a time from the final "
                   "recipe.\n", *_table_rows(ablation), ""]
     if bounds:
-        lines += ["### What bounds the remaining error (final recipe, full model, three arm seeds)\n",
-                  "The same runs with one imperfection of the arm switched off at a time (the arm's parameters), "
-                  "and with noise-free markers:\n", *_table_rows(bounds), ""]
+        lines += ["### What bounds the remaining error (final recipe, full model, the same arm seeds)\n",
+                  "The final row above with one imperfection of the arm switched off at a time (the arm's "
+                  "parameters), and with noise-free markers:\n", *_table_rows(bounds), ""]
     if floors:
         lines += ["The best any constant command reaches on the clean arm (Nelder-Mead over the three duty "
                   "cycles, 8 s settles): the pose itself is not the limit.\n",

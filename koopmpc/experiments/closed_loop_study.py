@@ -207,7 +207,7 @@ class _FloorTask:
 
     pose: Any
     arm: ArmSpec
-    max_evaluations: int = 80
+    max_evaluations: int = 60
 
 
 def _run_floor_task(task: _FloorTask) -> dict[str, Any]:
@@ -243,31 +243,25 @@ def _run_any(task: Any) -> Any:
 
 def _ablation_cases() -> list[_Case]:
     """What each ingredient contributes (full model), one change at a time from the final recipe."""
-    prev = tuple(PREVIOUS_WEIGHTS.items())
     return [
-        _Case("previous recipe (R = 3e5, S = 1e5, no play model)", "full", prev),
+        _Case("previous recipe (R = 3e5, S = 1e5, no play model)", "full", tuple(PREVIOUS_WEIGHTS.items())),
         _Case("previous weights + play inverse", "full", (("R", 3e5), ("S", 1e5))),
         _Case("final without the play inverse", "full", (("valve_play", 0.0),)),
         _Case("final without offset-free estimation", "full", (("offset_free", False),)),
         _Case("final with a slow disturbance (1e-3 mm^2/sample)", "full", (("disturbance_noise", 1e-3),)),
-        _Case("final with S = 1e5", "full", (("S", 1e5),)),
-        _Case("final with R = 0 (rate weight only)", "full", (("R", 0.0),)),
         _Case("final (defaults + the valves' play)", "full"),
     ]
 
 
 def _bound_cases() -> list[_Case]:
-    """The final recipe on the arm with one imperfection switched off at a time."""
+    """The final recipe on the arm with one imperfection switched off at a time (the ablation's last row: all on)."""
+    clean = (("valve_play", 0.0), ("supply_std_kpa", 0.0), ("creep", 0.0))
     return [
-        _Case("as is (play, supply fluctuation, creep, 0.1 mm noise, 10% lost)", "full"),
         _Case("valve play off", "full", arm_overrides=(("valve_play", 0.0),)),
         _Case("steady supply", "full", arm_overrides=(("supply_std_kpa", 0.0),)),
         _Case("no creep", "full", arm_overrides=(("creep", 0.0),)),
         _Case("noise-free markers, none lost", "full", perfect_markers=True),
-        _Case("clean arm (no play, steady supply, no creep)", "full",
-              arm_overrides=(("valve_play", 0.0), ("supply_std_kpa", 0.0), ("creep", 0.0))),
-        _Case("clean arm and perfect markers", "full",
-              arm_overrides=(("valve_play", 0.0), ("supply_std_kpa", 0.0), ("creep", 0.0)), perfect_markers=True),
+        _Case("clean arm and perfect markers", "full", arm_overrides=clean, perfect_markers=True),
     ]
 
 
@@ -365,7 +359,7 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
                                extra_R=() if quick or k != "full" else
                                tuple(R for R in OPEN_LOOP_R_SENSITIVITY if R != lqr_R)))
     n_main = len(tasks)
-    seeds = (arm_seed, arm_seed + 1, arm_seed + 2)
+    seeds = (arm_seed, arm_seed + 1)  # the ablation's and the bounds table's arm seeds
     ablation = [] if quick else _ablation_cases()
     bounds = [] if quick else _bound_cases()
     for case in ablation + bounds:
