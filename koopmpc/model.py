@@ -17,6 +17,7 @@ from koopmpc.errors import KoopmpcError, ModelFileError
 from koopmpc.files import savez_atomic
 from koopmpc.metrics import OneStepError, one_step_error
 from koopmpc.observables import Observable, observable_from_config
+from koopmpc.prediction import prediction_errors
 
 MODEL_FORMAT_VERSION = 1
 
@@ -193,8 +194,6 @@ class KoopmanModel:
         """Open-loop multi-step prediction error per horizon, in output units and normalised by the
         outputs' range (see :func:`koopmpc.prediction.prediction_errors`; returns its
         :class:`~koopmpc.prediction.PredictionErrors`)."""
-        from koopmpc.prediction import prediction_errors
-
         return prediction_errors(self, data, horizons, stride=stride, output_range=output_range)
 
     def to_statespace(self) -> Any:

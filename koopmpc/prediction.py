@@ -31,6 +31,7 @@ import numpy as np
 from koopmpc._validation import as_array, positive_int
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.observables import Delays
 
 if TYPE_CHECKING:  # pragma: no cover
     from koopmpc.model import KoopmanModel
@@ -190,9 +191,8 @@ def prediction_errors(
         When predictions overflow (an unstable model over a long horizon: the error is inf)
         or an output of zero range is left out of the normalised error.
     """
-    from koopmpc.model import KoopmanModel
-
-    if not isinstance(model, KoopmanModel):
+    # duck-typed (this module sits below koopmpc.model, which delegates to it)
+    if not all(hasattr(model, name) for name in ("A", "B", "C", "observables", "lift")):
         raise KoopmpcError(f"model must be a KoopmanModel, got {type(model).__name__}")
     if model.observables is None:
         raise KoopmpcError("model has no observables; cannot lift the measured history at each start")
@@ -373,8 +373,6 @@ def _delay_recursion(model: KoopmanModel, hs: np.ndarray) -> tuple[Any, Any] | N
     buffer of the measured history, each step one product of a contiguous window of it: no
     lifted state is formed and nothing is gathered.
     """
-    from koopmpc.observables import Delays
-
     obs = model.observables
     if type(obs) is not Delays:
         return None
