@@ -83,14 +83,15 @@ static void model_input(const kmpc_real *u, kmpc_real *um)
 }
 
 /* ------------------------------------------------------------------ filter */
-/* y (rows) += A x with A column-major (rows, cols): every column is one vectorised multiply-add */
-static void gemv_cols(const kmpc_real *A, int rows, int cols, const kmpc_real *x, kmpc_real *y)
+/* y (rows) += A x with A column-major (rows, cols): every column is one vectorised multiply-add
+ * (restrict, and no test for a zero x[j]: together they halved the time of these loops) */
+static void gemv_cols(const kmpc_real *restrict A, int rows, int cols, const kmpc_real *restrict x,
+                      kmpc_real *restrict y)
 {
     int i, j;
     for (j = 0; j < cols; ++j) {
         const kmpc_real *col = A + (size_t)j * rows;
         kmpc_real xj = x[j];
-        if (xj == 0) continue;
         for (i = 0; i < rows; ++i) y[i] += col[i] * xj;
     }
 }
@@ -118,11 +119,8 @@ static int filter_correct(kmpc_t *c, const kmpc_real *y)
     kmpc_real *e = c->e;
     /* e = y - H x over the columns of H that are not zero */
     for (i = 0; i < KMPC_P; ++i) c->w[i] = 0;
-    for (j = 0; j < KMPC_NHCOLS; ++j) {
-        const kmpc_real *col = kmpc_H_dense + (size_t)j * KMPC_P;
-        kmpc_real xj = c->x[kmpc_H_cols[j]];
-        for (i = 0; i < KMPC_P; ++i) c->w[i] += col[i] * xj;
-    }
+    for (j = 0; j < KMPC_NHCOLS; ++j) c->xn[j] = c->x[kmpc_H_cols[j]]; /* xn: scratch here */
+    gemv_cols(kmpc_H_dense, KMPC_P, KMPC_NHCOLS, c->xn, c->w);
     for (i = 0; i < KMPC_P; ++i) {
         if (!kmpc_finite(y[i])) {
             e[i] = 0;

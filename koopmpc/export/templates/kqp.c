@@ -125,6 +125,13 @@ static void directions(kqp_t *s)
     }
 }
 
+/* y += a x (restrict: vectorised without overlap checks) */
+static void axpy(kqp_real *restrict y, const kqp_real *restrict x, kqp_real a, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) y[i] += a * x[i];
+}
+
 /* Givens rotation [c s; -s c] taking (a, b) to (h, 0), with scaling against under/overflow; 0: b negligible */
 static int givens(kqp_real a, kqp_real b, kqp_real *h, kqp_real *cs, kqp_real *sn)
 {
@@ -138,7 +145,7 @@ static int givens(kqp_real a, kqp_real b, kqp_real *h, kqp_real *cs, kqp_real *s
     return 1;
 }
 
-static void rotate_cols(kqp_real *a, kqp_real *b, int n, kqp_real c, kqp_real sn)
+static void rotate_cols(kqp_real *restrict a, kqp_real *restrict b, int n, kqp_real c, kqp_real sn)
 {
     int i;
     for (i = 0; i < n; ++i) {
@@ -233,11 +240,7 @@ static void active_set_solution(kqp_t *s, const kqp_real *x_unc, const kqp_real 
         w[i] = t / R[i + (size_t)i * nv];
     }
     memcpy(x, x_unc, sizeof(kqp_real) * nv);
-    for (j = 0; j < k; ++j) {
-        const kqp_real *col = J + (size_t)j * nv;
-        kqp_real wj = w[j];
-        for (i = 0; i < nv; ++i) x[i] += wj * col[i];
-    }
+    for (j = 0; j < k; ++j) axpy(x, J + (size_t)j * nv, w[j], nv);
     /* u = R^-1 w */
     for (i = k - 1; i >= 0; --i) {
         kqp_real t = w[i];
@@ -373,7 +376,7 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                     drop_constraint(s, l);
                     continue;
                 }
-                for (i = 0; i < nv; ++i) x[i] += t * s->z[i];
+                axpy(x, s->z, t, nv);
                 for (i = 0; i < k; ++i) s->u[i] -= t * s->r[i];
                 up += t;
                 if (t == t2) {
