@@ -279,7 +279,7 @@ def _animations(ctx: Any, out: Path, runs: Sequence[ClosedLoopRun], tracking: Ma
                             title="static pose, mismatched arm (tip 50 g, muscles 15% weaker)")
         figs["animation_pose"] = ctx.figure("closed_loop_animation_pose", path)
     tr = [r for r in tracking.get("runs", []) if r.arm == "nominal" and r.model == "full"
-          and r.name in ("closed_loop_mpc", "open_loop_lqr_R=1e+03", "feed_forward")]
+          and r.name in ("closed_loop_mpc", "closed_loop_mpc_no_preview", "feed_forward")]
     if tr:
         path = animate_runs({r.name.replace("_", " "): r for r in tr}, out / "closed_loop_tracking.gif",
                             target=tracking["trajectory"], title="moving target, nominal arm")

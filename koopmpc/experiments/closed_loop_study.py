@@ -256,12 +256,13 @@ def _ablation_cases() -> list[_Case]:
 def _bound_cases() -> list[_Case]:
     """The final recipe on the arm with one imperfection switched off at a time (the ablation's last row: all on)."""
     clean = (("valve_play", 0.0), ("supply_std_kpa", 0.0), ("creep", 0.0))
+    no_play = (("valve_play", 0.0),)  # valves without play: the controller is told so (nothing to invert)
     return [
-        _Case("valve play off", "full", arm_overrides=(("valve_play", 0.0),)),
+        _Case("valve play off", "full", no_play, arm_overrides=no_play),
         _Case("steady supply", "full", arm_overrides=(("supply_std_kpa", 0.0),)),
         _Case("no creep", "full", arm_overrides=(("creep", 0.0),)),
         _Case("noise-free markers, none lost", "full", perfect_markers=True),
-        _Case("clean arm and perfect markers", "full", arm_overrides=clean, perfect_markers=True),
+        _Case("clean arm and perfect markers", "full", no_play, arm_overrides=clean, perfect_markers=True),
     ]
 
 
