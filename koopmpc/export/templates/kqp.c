@@ -84,6 +84,13 @@ static kqp_real bound_of(const kqp_t *s, int c, int side, const kqp_real *lb, co
     return side ? -ru[c - s->nv] : rl[c - s->nv];
 }
 
+/* y += a x (restrict: vectorised without overlap checks) */
+static void axpy(kqp_real *restrict y, const kqp_real *restrict x, kqp_real a, int n)
+{
+    int i;
+    for (i = 0; i < n; ++i) y[i] += a * x[i];
+}
+
 /* d = J' n for constraint c, side */
 static void compute_d(kqp_t *s, int c, int side)
 {
@@ -125,13 +132,6 @@ static void directions(kqp_t *s)
     }
 }
 
-/* y += a x (restrict: vectorised without overlap checks) */
-static void axpy(kqp_real *restrict y, const kqp_real *restrict x, kqp_real a, int n)
-{
-    int i;
-    for (i = 0; i < n; ++i) y[i] += a * x[i];
-}
-
 /* Givens rotation [c s; -s c] taking (a, b) to (h, 0), with scaling against under/overflow; 0: b negligible */
 static int givens(kqp_real a, kqp_real b, kqp_real *h, kqp_real *cs, kqp_real *sn)
 {
@@ -155,23 +155,28 @@ static void rotate_cols(kqp_real *restrict a, kqp_real *restrict b, int n, kqp_r
     }
 }
 
-/* rotate the columns nact.. of J so that d = J' n has a single nonzero entry d[nact] past the
- * active part (J2's span, the null space of the active normals, is unchanged: harmless even when
- * the constraint is not added) */
+/* transform the columns nact.. of J (one Householder reflection) so that d = J' n has a single
+ * nonzero entry d[nact] past the active part (J2's span, the null space of the active normals, is
+ * unchanged: harmless even when the constraint is not added) */
 static void rotate_d(kqp_t *s)
 {
-    int nv = s->nv, k = s->nact, j;
-    kqp_real *d = s->d, *J = s->J;
-    for (j = nv - 1; j > k; --j) {
-        kqp_real h, cs, sn;
-        if (!givens(d[j - 1], d[j], &h, &cs, &sn)) {
-            d[j] = 0;
-            continue;
-        }
-        d[j - 1] = h;
-        d[j] = 0;
-        rotate_cols(J + (size_t)(j - 1) * nv, J + (size_t)j * nv, nv, cs, sn);
-    }
+    int nv = s->nv, k = s->nact, m = nv - k, i, j;
+    kqp_real *d = s->d, *J = s->J, *v = s->tmp, *w = s->slack, alpha = 0, vtv, sign, scale = 0;
+    if (m <= 1) return;
+    for (j = k; j < nv; ++j)
+        if (KQP_FABS(d[j]) > scale) scale = KQP_FABS(d[j]);
+    if (scale == 0) return;
+    for (j = k; j < nv; ++j) alpha += (d[j] / scale) * (d[j] / scale);
+    alpha = scale * KQP_SQRT(alpha);
+    sign = d[k] >= 0 ? 1 : -1;
+    for (j = 0; j < m; ++j) v[j] = d[k + j];
+    v[0] += sign * alpha;
+    vtv = 2 * alpha * (alpha + KQP_FABS(d[k]));
+    for (i = 0; i < nv; ++i) w[i] = 0;
+    for (j = 0; j < m; ++j) axpy(w, J + (size_t)(k + j) * nv, v[j], nv);
+    for (j = 0; j < m; ++j) axpy(J + (size_t)(k + j) * nv, w, -2 * v[j] / vtv, nv);
+    d[k] = -sign * alpha;
+    for (j = k + 1; j < nv; ++j) d[j] = 0;
 }
 
 /* append constraint (c, side) whose d has been rotated (rotate_d); 0 if it depends on the active ones */
