@@ -27,7 +27,7 @@ def animate_runs(
     title: str = "",
     frames: int = 40,
     fps: int = 8,
-    dpi: int = 60,
+    dpi: int = 80,
 ) -> Path:
     """Write a GIF of several runs side by side (side view x-z and the tip's path from below).
 
@@ -81,7 +81,7 @@ def animate_runs(
         chains = [ax.plot([], [], "-o", ms=2.5, lw=1.2, color=f"C{j}")[0]
                   for j in range(Y.shape[1] // MARKERS_PER_MUSCLE)]
         trail = ax.plot([], [], "-", lw=0.6, color="0.5")[0]
-        text = ax.text(0.02, 0.02, "", transform=ax.transAxes, fontsize=7)
+        text = ax.text(0.02, 0.97, "", transform=ax.transAxes, fontsize=7, va="top")
         artists.append((goal, chains, trail, text))
     if title:
         fig.suptitle(title, fontsize=9)
