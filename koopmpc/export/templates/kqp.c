@@ -91,6 +91,19 @@ static void axpy(kqp_real *restrict y, const kqp_real *restrict x, kqp_real a, i
     for (i = 0; i < n; ++i) y[i] += a * x[i];
 }
 
+/* y += sum_j a[j] X[:, j] over ncols columns of the column-major X (leading dimension n), four
+ * columns per pass over y */
+static void gemv_acc(kqp_real *restrict y, const kqp_real *restrict X, const kqp_real *a, int n, int ncols)
+{
+    int i, j = 0;
+    for (; j + 4 <= ncols; j += 4) {
+        const kqp_real *x0 = X + (size_t)j * n, *x1 = x0 + n, *x2 = x1 + n, *x3 = x2 + n;
+        kqp_real a0 = a[j], a1 = a[j + 1], a2 = a[j + 2], a3 = a[j + 3];
+        for (i = 0; i < n; ++i) y[i] += (a0 * x0[i] + a1 * x1[i]) + (a2 * x2[i] + a3 * x3[i]);
+    }
+    for (; j < ncols; ++j) axpy(y, X + (size_t)j * n, a[j], n);
+}
+
 /* d = J' n for constraint c, side */
 static void compute_d(kqp_t *s, int c, int side)
 {
@@ -173,7 +186,7 @@ static void rotate_d(kqp_t *s)
     v[0] += sign * alpha;
     vtv = 2 * alpha * (alpha + KQP_FABS(d[k]));
     for (i = 0; i < nv; ++i) w[i] = 0;
-    for (j = 0; j < m; ++j) axpy(w, J + (size_t)(k + j) * nv, v[j], nv);
+    gemv_acc(w, J + (size_t)k * nv, v, nv, m);
     for (j = 0; j < m; ++j) axpy(J + (size_t)(k + j) * nv, w, -2 * v[j] / vtv, nv);
     d[k] = -sign * alpha;
     for (j = k + 1; j < nv; ++j) d[j] = 0;
@@ -245,7 +258,7 @@ static void active_set_solution(kqp_t *s, const kqp_real *x_unc, const kqp_real 
         w[i] = t / R[i + (size_t)i * nv];
     }
     memcpy(x, x_unc, sizeof(kqp_real) * nv);
-    for (j = 0; j < k; ++j) axpy(x, J + (size_t)j * nv, w[j], nv);
+    gemv_acc(x, J, w, nv, k);
     /* u = R^-1 w */
     for (i = k - 1; i >= 0; --i) {
         kqp_real t = w[i];
