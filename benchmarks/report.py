@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.harness import format_value, results_markdown
+from koopmpc.files import write_text_atomic
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -102,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     doc = json.loads(path.read_text())
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    args.output.write_text(render(doc, args.results_dir, args.output, args.images))
+    write_text_atomic(args.output, render(doc, args.results_dir, args.output, args.images))
     print(f"wrote {args.output} (figures in {args.images})")
     return 0
 

@@ -45,6 +45,7 @@ from koopmpc._json import to_jsonable
 from koopmpc._validation import positive_int
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.files import atomic_open, write_text_atomic
 from koopmpc.fit import HDMDAccumulator, delay_window_positions, window_gram
 from koopmpc.model import KoopmanModel
 from koopmpc.observables import Delays, Observable
@@ -268,7 +269,7 @@ class SelectionResult:
         """Write the table and the choice as JSON (inf scores as null)."""
         path = Path(path)
         doc = {"horizon": self.horizon, "folds": self.folds, "best": self.best, "info": self.info, "table": self.table}
-        path.write_text(json.dumps(to_jsonable(doc), indent=2))
+        write_text_atomic(path, json.dumps(to_jsonable(doc), indent=2))
         return path
 
     def to_csv(self, path: str | Path) -> Path:
@@ -277,7 +278,7 @@ class SelectionResult:
 
         path = Path(path)
         keys = list(self.table[0])
-        with open(path, "w", newline="") as fh:
+        with atomic_open(path, "w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=keys)
             w.writeheader()
             for r in self.table:

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.files import write_text_atomic
 
 __all__ = ["BEST_METHOD", "OTHER_METHODS", "model_key", "reduce_all", "run_reduction_spectrum", "run_tradeoff"]
 
@@ -143,8 +144,8 @@ def run_reduction_spectrum(ctx: Any, spec: Any) -> dict[str, Any]:
     affine = _affine_ranking(ctx, sizes)
     ctx.shared["reduction"] = {"one_step_rmse_mm": {k: v["rmse"] for k, v in table.items()},
                                "n_lift": {k: v["n_lift"] for k, v in table.items()}}
-    (Path(ctx.out) / "reduction_one_step.json").write_text(json.dumps({"models": table, "affine": affine},
-                                                                      indent=2, default=float))
+    write_text_atomic(Path(ctx.out) / "reduction_one_step.json",
+                      json.dumps({"models": table, "affine": affine}, indent=2, default=float))
     mid = sizes[len(sizes) // 2] if sizes else None
     figs = {}
     if mid is not None:
@@ -270,7 +271,7 @@ def run_tradeoff(ctx: Any) -> dict[str, Any]:
     path = plot_tradeoff(rows, Path(ctx.out) / "reduction_tradeoff.png",
                          title="Model size: one-step and closed-loop error, controller cost")
     fig = ctx.figure("reduction_tradeoff", path)
-    (Path(ctx.out) / "reduction_tradeoff.json").write_text(json.dumps(rows, indent=2, default=float))
+    write_text_atomic(Path(ctx.out) / "reduction_tradeoff.json", json.dumps(rows, indent=2, default=float))
     return {"summary": rows, "report": _tradeoff_report(rows, fig, bool(cl), ctx)}
 
 
@@ -431,7 +432,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"{row['rms_mm']:.2f} mm, open {_fmt(row['open_loop_steady_state_mm'])} / "
                   f"{_fmt(row['open_loop_rms_mm'])} mm, {_fmt(row['step_ms'])} ms", flush=True)
     if args.out:
-        Path(args.out).write_text(json.dumps(out, indent=2, default=float))
+        write_text_atomic(Path(args.out), json.dumps(out, indent=2, default=float))
     return 0
 
 

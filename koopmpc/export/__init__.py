@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from koopmpc.export._build import CompilerNotFoundError, find_compiler
+from koopmpc.files import write_text_atomic
 
 __all__ = ["CompilerNotFoundError", "export_c", "find_compiler", "load_c"]
 
@@ -57,7 +58,7 @@ def export_c(controller: Any, out_dir: str | Path, *, preview: bool = False) -> 
         "lower": im.lower.tolist(), "upper": im.upper.tolist(),
         "plant_matrix": im.plant_matrix.tolist(), "plant_offset": im.plant_offset.tolist(),
     }  # fmt: skip
-    (out / "kmpc_meta.json").write_text(json.dumps(meta, indent=1))
+    write_text_atomic(out / "kmpc_meta.json", json.dumps(meta, indent=1))
     return out
 
 
