@@ -138,7 +138,7 @@ def _push_summary(runs: Sequence[ClosedLoopRun], start_s: float, force_N: Sequen
         before = r.error_mm[(r.t >= start_s - 2.0) & (r.t < start_s)]
         out["runs"][r.name] = {
             "before_push_mm": float(np.sqrt(np.mean(before**2))) if before.size else None,
-            "peak_after_push_mm": float(np.nanmax(r.error_mm[r.t >= start_s])),
+            "peak_after_push_mm": float(np.nanmax(after)) if (after := r.error_mm[r.t >= start_s]).size else None,
             "steady_state_mm": r.steady_state_error_mm,
         }
     return out
