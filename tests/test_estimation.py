@@ -416,3 +416,29 @@ def test_from_data_builds_a_working_filter():
     for t in range(1, 200):
         kf.update(data.y[t], U[t - 1])
     assert np.linalg.norm(kf.z - X[199]) < 0.1
+
+
+@pytest.mark.parametrize("n_lost", [1, 3, 5])
+def test_steady_state_lost_markers_equal_the_gain_of_the_finite_entries(n_lost):
+    """Up to p/2 lost: the block-inverse correction; more: the cached gain; both are K_s = P H_s' S_ss^-1."""
+    rng = np.random.default_rng(7)
+    n, p = 4, 6
+    A = 0.9 * np.linalg.qr(rng.normal(size=(n, n)))[0]
+    model = KoopmanModel(A, rng.normal(size=(n, 2)), rng.normal(size=(p, n)), dt=1.0)
+    kf = LiftedKalmanFilter(model, 0.1, np.linspace(0.1, 0.6, p), disturbance="output", mode="steady_state")
+    x0 = rng.normal(size=n)
+    kf.reset(x0, d0=np.full(p, 0.2))
+    y = rng.normal(size=p)
+    lost = rng.choice(p, size=n_lost, replace=False)
+    y[lost] = np.nan
+    u = rng.normal(size=2)
+    z = kf.update(y, u)
+    # reference: the textbook correction with the finite rows only
+    P = kf.steady_state_covariance
+    H = np.hstack([model.C, np.eye(p)])
+    s = np.isfinite(y)
+    x_prior = np.concatenate([A @ x0 + model.B @ u, np.full(p, 0.2)])
+    S = H[s] @ P @ H[s].T + np.diag(np.linspace(0.1, 0.6, p))[np.ix_(s, s)]
+    x_post = x_prior + P @ H[s].T @ np.linalg.solve(S, y[s] - H[s] @ x_prior)
+    np.testing.assert_allclose(z, x_post[:n], atol=1e-10)
+    np.testing.assert_allclose(kf.disturbance, x_post[n:], atol=1e-10)
