@@ -28,9 +28,10 @@ from typing import Any, Literal
 import numpy as np
 
 from koopmpc._validation import as_array, model_matrices, positive_float, positive_int, weight_matrix
-from koopmpc.control.condensed import MPCData, ParametricQP, condensed_qp, cost_scale, sparse_qp
+from koopmpc.control.condensed import MPCData, ParametricQP, condensed_qp, cost_scale
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.qp import QPInfo, QPSolver, make_solver
+from koopmpc.control.sparse import sparse_qp
 from koopmpc.control.steady_state import SteadyStateSolver
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.riccati import solve_dare
