@@ -30,7 +30,7 @@ class _KQP(ctypes.Structure):
         ("J0", ctypes.c_void_p), ("row_ptr", ctypes.c_void_p), ("row_idx", ctypes.c_void_p),
         ("row_val", ctypes.c_void_p), ("max_iter", ctypes.c_int), ("tol", ctypes.c_double),
         ("stage_vars", ctypes.c_int), ("stage_rows", ctypes.c_int), ("shift_after", ctypes.c_int),
-        *[(name, ctypes.c_void_p) for name in ("J", "R", "x", "d", "z", "r", "u", "tmp", "slack", "dummy",
+        *[(name, ctypes.c_void_p) for name in ("J", "R", "Hinv", "x", "d", "z", "r", "u", "tmp", "slack", "dummy",
                                                "act", "pos", "list")],
         ("nact", ctypes.c_int), ("status", ctypes.c_int), ("iterations", ctypes.c_int),
         ("iterations_prev", ctypes.c_int),

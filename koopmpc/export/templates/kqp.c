@@ -36,7 +36,8 @@ void kqp_setup(kqp_t *s, int nv, int nr, const kqp_real *J0, const int *row_ptr,
 #endif
     s->J = mem;
     s->R = mem + nn;
-    s->x = mem + 2 * nn;
+    s->Hinv = mem + 2 * nn;
+    s->x = mem + 3 * nn;
     s->d = s->x + nv;
     s->z = s->d + nv;
     s->r = s->z + nv;
@@ -51,14 +52,22 @@ void kqp_setup(kqp_t *s, int nv, int nr, const kqp_real *J0, const int *row_ptr,
     s->shift_after = 8;
     s->status = 0;
     s->iterations = 0;
+    { /* H^-1 = J0 J0' (J0 upper triangular): entry (a, b) sums over the columns j >= max(a, b) */
+        int a, b, j;
+        for (b = 0; b < nv; ++b)
+            for (a = 0; a <= b; ++a) {
+                kqp_real t = 0;
+                for (j = b; j < nv; ++j) t += J0[a + (size_t)j * nv] * J0[b + (size_t)j * nv];
+                s->Hinv[a + (size_t)b * nv] = s->Hinv[b + (size_t)a * nv] = t;
+            }
+    }
     kqp_cold(s);
 }
 
 void kqp_cold(kqp_t *s)
 {
     int i, nc = s->nv + s->nr;
-    memcpy(s->J, s->J0, sizeof(kqp_real) * (size_t)s->nv * s->nv);
-    s->nact = 0;
+    s->nact = 0; /* J1 and R empty: the columns of J are written as constraints are added */
     for (i = 0; i < nc; ++i) s->pos[i] = -1;
 }
 
@@ -104,45 +113,65 @@ static void gemv_acc(kqp_real *restrict y, const kqp_real *restrict X, const kqp
     for (; j < ncols; ++j) axpy(y, X + (size_t)j * n, a[j], n);
 }
 
-/* d = J' n for constraint c, side */
-static void compute_d(kqp_t *s, int c, int side)
+/* r = R^-1 b for the leading k x k block of the upper-triangular R (column-major, leading dimension
+ * nv): column-oriented back substitution, each step one contiguous (vectorised) column update */
+static void back_solve(const kqp_real *R, int nv, int k, const kqp_real *b, kqp_real *restrict r)
 {
-    int nv = s->nv, j;
-    const kqp_real *J = s->J;
-    kqp_real *d = s->d;
-    if (c < nv) {
-        for (j = 0; j < nv; ++j) d[j] = J[c + (size_t)j * nv];
-    } else {
-        int r = c - nv, k;
-        for (j = 0; j < nv; ++j) d[j] = 0;
-        for (k = s->row_ptr[r]; k < s->row_ptr[r + 1]; ++k) {
-            kqp_real a = s->row_val[k];
-            int i = s->row_idx[k];
-            for (j = 0; j < nv; ++j) d[j] += a * J[i + (size_t)j * nv];
-        }
+    int i, j;
+    for (i = 0; i < k; ++i) r[i] = b[i];
+    for (i = k - 1; i >= 0; --i) {
+        const kqp_real *restrict col = R + (size_t)i * nv;
+        kqp_real ri = r[i] / col[i];
+        r[i] = ri;
+        for (j = 0; j < i; ++j) r[j] -= col[j] * ri;
     }
-    if (side)
-        for (j = 0; j < nv; ++j) d[j] = -d[j];
 }
 
-/* after rotate_d: z = J2 d2 = d[k] J[:, k] (the only nonzero entry of d2), r = R^-1 d1 */
-static void directions(kqp_t *s)
+/* Goldfarb-Idnani step 2(a) for the constraint (c, side) with normal n (side 1: -n): d1 = J1' n in d
+ * (k = nact entries), the dual direction r = R^-1 d1, and the primal direction
+ * z = J2 J2' n = H^-1 n - J1 d1 (J J' = H^-1 for J = L^-T Q): the free columns J2 are never formed,
+ * so this costs nv k instead of a reflection of the nv - k free columns. For a bound, n = e_c: d1 is
+ * row c of J1 and H^-1 n column c of H^-1 (no matrix-vector product). Returns n' z (= |J2' n|^2, zero
+ * when n depends on the active normals) and *dn = n' H^-1 n. */
+static kqp_real step_directions(kqp_t *s, int c, int side, kqp_real *dn)
 {
     int nv = s->nv, k = s->nact, i, j;
-    kqp_real *z = s->z, *r = s->r, *d = s->d;
-    const kqp_real *R = s->R;
-    if (k < nv) {
-        const kqp_real *col = s->J + (size_t)k * nv;
-        kqp_real dk = d[k];
-        for (i = 0; i < nv; ++i) z[i] = dk * col[i];
+    const kqp_real *J = s->J, *Hinv = s->Hinv;
+    kqp_real *restrict d = s->d, *restrict z = s->z, *restrict nd = s->tmp, sg = side ? -1 : 1, nz;
+    if (c < nv) {
+        const kqp_real *hc = Hinv + (size_t)c * nv;
+        for (j = 0; j < k; ++j) d[j] = sg * J[c + (size_t)j * nv];
+        for (i = 0; i < nv; ++i) z[i] = sg * hc[i];
+        *dn = hc[c];
     } else {
+        int r = c - nv, q;
+        for (j = 0; j < k; ++j) d[j] = 0;
         for (i = 0; i < nv; ++i) z[i] = 0;
+        for (q = s->row_ptr[r]; q < s->row_ptr[r + 1]; ++q) {
+            kqp_real a = sg * s->row_val[q];
+            int ii = s->row_idx[q];
+            for (j = 0; j < k; ++j) d[j] += a * J[ii + (size_t)j * nv];
+            axpy(z, Hinv + (size_t)ii * nv, a, nv);
+        }
+        *dn = dot_n(s, c, side, z);
     }
-    for (i = k - 1; i >= 0; --i) {
-        kqp_real t = d[i];
-        for (j = i + 1; j < k; ++j) t -= R[i + (size_t)j * nv] * r[j];
-        r[i] = t / R[i + (size_t)i * nv];
-    }
+    for (j = 0; j < k; ++j) nd[j] = -d[j];
+    gemv_acc(z, J, nd, nv, k);
+    back_solve(s->R, nv, k, d, s->r);
+    nz = dot_n(s, c, side, z);
+    return nz > 0 ? nz : 0;
+}
+
+/* after drop_constraint during an addition (which rotated d with J1): the dropped direction, the
+ * last column of the old J1, joins J2, so z gains that column times its entry of d; r is re-solved */
+static kqp_real directions_after_drop(kqp_t *s, int c, int side)
+{
+    int k = s->nact;
+    kqp_real nz;
+    axpy(s->z, s->J + (size_t)k * s->nv, s->d[k], s->nv);
+    back_solve(s->R, s->nv, k, s->d, s->r);
+    nz = dot_n(s, c, side, s->z);
+    return nz > 0 ? nz : 0;
 }
 
 /* Givens rotation [c s; -s c] taking (a, b) to (h, 0), with scaling against under/overflow; 0: b negligible */
@@ -168,37 +197,19 @@ static void rotate_cols(kqp_real *restrict a, kqp_real *restrict b, int n, kqp_r
     }
 }
 
-/* transform the columns nact.. of J (one Householder reflection) so that d = J' n has a single
- * nonzero entry d[nact] past the active part (J2's span, the null space of the active normals, is
- * unchanged: harmless even when the constraint is not added) */
-static void rotate_d(kqp_t *s)
-{
-    int nv = s->nv, k = s->nact, m = nv - k, i, j;
-    kqp_real *d = s->d, *J = s->J, *v = s->tmp, *w = s->slack, alpha = 0, vtv, sign, scale = 0;
-    if (m <= 1) return;
-    for (j = k; j < nv; ++j)
-        if (KQP_FABS(d[j]) > scale) scale = KQP_FABS(d[j]);
-    if (scale == 0) return;
-    for (j = k; j < nv; ++j) alpha += (d[j] / scale) * (d[j] / scale);
-    alpha = scale * KQP_SQRT(alpha);
-    sign = d[k] >= 0 ? 1 : -1;
-    for (j = 0; j < m; ++j) v[j] = d[k + j];
-    v[0] += sign * alpha;
-    vtv = 2 * alpha * (alpha + KQP_FABS(d[k]));
-    for (i = 0; i < nv; ++i) w[i] = 0;
-    gemv_acc(w, J + (size_t)k * nv, v, nv, m);
-    for (j = 0; j < m; ++j) axpy(J + (size_t)(k + j) * nv, w, -2 * v[j] / vtv, nv);
-    d[k] = -sign * alpha;
-    for (j = k + 1; j < nv; ++j) d[j] = 0;
-}
-
-/* append constraint (c, side) whose d has been rotated (rotate_d); 0 if it depends on the active ones */
-static int append_constraint(kqp_t *s, int c, int side, kqp_real mult)
+/* Goldfarb-Idnani step 3 (full step): append constraint (c, side) after step_directions, with
+ * nz = n' z > 0: J1 gains z / |J2' n| and R the column (d1, |J2' n|); 0 if n depends on the
+ * active normals */
+static int append_constraint(kqp_t *s, int c, int side, kqp_real nz, kqp_real dn, kqp_real mult)
 {
     int nv = s->nv, k = s->nact, j;
-    kqp_real *d = s->d, *R = s->R;
-    if (k >= nv || KQP_FABS(d[k]) <= KQP_EPS) return 0;
-    for (j = 0; j <= k; ++j) R[j + (size_t)k * nv] = d[j];
+    kqp_real *R = s->R, h, *restrict col = s->J + (size_t)k * nv;
+    const kqp_real *restrict z = s->z;
+    if (k >= nv || !(nz > KQP_EPS * dn)) return 0;
+    h = KQP_SQRT(nz);
+    for (j = 0; j < k; ++j) R[j + (size_t)k * nv] = s->d[j];
+    R[k + (size_t)k * nv] = h;
+    for (j = 0; j < nv; ++j) col[j] = z[j] / h;
     s->act[k] = 2 * c + side;
     s->u[k] = mult;
     s->pos[c] = k;
@@ -206,18 +217,12 @@ static int append_constraint(kqp_t *s, int c, int side, kqp_real mult)
     return 1;
 }
 
-/* append constraint (c, side) with d = J' n already computed */
-static int add_constraint(kqp_t *s, int c, int side, kqp_real mult)
-{
-    rotate_d(s);
-    return append_constraint(s, c, side, mult);
-}
-
-/* remove the active constraint at position l */
+/* remove the active constraint at position l: Givens rotations of the columns l.. of J1 restore R's
+ * triangle (and are applied to d, so that an addition in progress keeps d = J1' n current) */
 static void drop_constraint(kqp_t *s, int l)
 {
     int nv = s->nv, k = s->nact, i, j, jj;
-    kqp_real *R = s->R, *J = s->J;
+    kqp_real *R = s->R, *J = s->J, *d = s->d;
     s->pos[s->act[l] >> 1] = -1;
     for (j = l; j < k - 1; ++j) {
         for (i = 0; i <= j + 1; ++i) R[i + (size_t)j * nv] = R[i + (size_t)(j + 1) * nv];
@@ -226,7 +231,7 @@ static void drop_constraint(kqp_t *s, int l)
         s->pos[s->act[j] >> 1] = j;
     }
     for (j = l; j < k - 1; ++j) {
-        kqp_real h, cs, sn;
+        kqp_real h, cs, sn, x, y;
         if (!givens(R[j + (size_t)j * nv], R[j + 1 + (size_t)j * nv], &h, &cs, &sn)) {
             R[j + 1 + (size_t)j * nv] = 0;
             continue;
@@ -234,11 +239,16 @@ static void drop_constraint(kqp_t *s, int l)
         R[j + (size_t)j * nv] = h;
         R[j + 1 + (size_t)j * nv] = 0;
         for (jj = j + 1; jj < k - 1; ++jj) {
-            kqp_real x = R[j + (size_t)jj * nv], y = R[j + 1 + (size_t)jj * nv];
+            x = R[j + (size_t)jj * nv];
+            y = R[j + 1 + (size_t)jj * nv];
             R[j + (size_t)jj * nv] = cs * x + sn * y;
             R[j + 1 + (size_t)jj * nv] = -sn * x + cs * y;
         }
         rotate_cols(J + (size_t)j * nv, J + (size_t)(j + 1) * nv, nv, cs, sn);
+        x = d[j];
+        y = d[j + 1];
+        d[j] = cs * x + sn * y;
+        d[j + 1] = -sn * x + cs * y;
     }
     s->nact = k - 1;
 }
@@ -259,12 +269,7 @@ static void active_set_solution(kqp_t *s, const kqp_real *x_unc, const kqp_real 
     }
     memcpy(x, x_unc, sizeof(kqp_real) * nv);
     gemv_acc(x, J, w, nv, k);
-    /* u = R^-1 w */
-    for (i = k - 1; i >= 0; --i) {
-        kqp_real t = w[i];
-        for (j = i + 1; j < k; ++j) t -= R[i + (size_t)j * nv] * s->u[j];
-        s->u[i] = t / R[i + (size_t)i * nv];
-    }
+    back_solve(R, nv, k, w, s->u); /* u = R^-1 w */
 }
 
 /* move the active set one stage earlier (the last stage kept too): only the constraints that
@@ -293,8 +298,8 @@ static void shift_active_set(kqp_t *s)
     for (i = 0; i < n && s->nact < nv; ++i) {
         int c = s->list[i] >> 1, side = s->list[i] & 1;
         if (s->pos[c] >= 0) continue;
-        compute_d(s, c, side);
-        add_constraint(s, c, side, 0); /* a dependent one is not added */
+        kqp_real dn, nz = step_directions(s, c, side, &dn);
+        append_constraint(s, c, side, nz, dn, 0); /* a dependent one is not added */
     }
 }
 
@@ -362,13 +367,15 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
         if (p < 0) break;
         if (++iter > s->max_iter) goto limit;
         {
-            kqp_real up = 0;
+            kqp_real up = 0, nz, dn;
+            int fresh = 1;
             for (;;) {
                 int k = s->nact, l = -1;
-                kqp_real t1 = KQP_INF, t2 = KQP_INF, t, zn = 0, dn = 0;
-                compute_d(s, p, ps);
-                rotate_d(s);
-                directions(s);
+                kqp_real t1 = KQP_INF, t2 = KQP_INF, t;
+                /* step 2(a): z, r (after a partial step's drop: updated, as d was rotated with J1) */
+                nz = fresh ? step_directions(s, p, ps, &dn) : directions_after_drop(s, p, ps);
+                fresh = 0;
+                /* step 2(b): the dual step length t1 (the first multiplier to reach zero), the primal t2 */
                 for (i = 0; i < k; ++i)
                     if (s->r[i] > KQP_EPS) {
                         kqp_real ratio = s->u[i] / s->r[i];
@@ -377,10 +384,8 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                             l = i;
                         }
                     }
-                for (i = 0; i < nv; ++i) dn += s->d[i] * s->d[i];
-                if (k < nv) zn = s->d[k] * s->d[k];
                 sp = dot_n(s, p, ps, x) - bound_of(s, p, ps, lb, ub, rl, ru);
-                if (zn > KQP_EPS * dn) t2 = -sp / zn;
+                if (k < nv && nz > KQP_EPS * dn) t2 = -sp / nz;
                 t = t1 < t2 ? t1 : t2;
                 if (t >= KQP_INF) {
                     s->status = KQP_INFEASIBLE;
@@ -397,8 +402,8 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                 axpy(x, s->z, t, nv);
                 for (i = 0; i < k; ++i) s->u[i] -= t * s->r[i];
                 up += t;
-                if (t == t2) {
-                    if (!append_constraint(s, p, ps, up)) {
+                if (t == t2) { /* full step: p joins the active set */
+                    if (!append_constraint(s, p, ps, nz, dn, up)) {
                         s->status = KQP_INFEASIBLE;
                         kqp_cold(s);
                         return s->status;

@@ -8,7 +8,10 @@
  * with a fixed positive definite H, given once as the upper-triangular factor
  * J0 = L^-T of H = L L' (column-major). The method starts from the unconstrained
  * minimiser -H^-1 q and adds violated constraints one at a time, keeping the
- * multipliers of the active set non-negative; every iterate solves the KKT
+ * multipliers of the active set non-negative. Only the active part J1 of
+ * J = L^-T Q is kept (J1' n_i = R for the active normals); the step direction
+ * J2 J2' n is H^-1 n - J1 J1' n with H^-1 formed once, so a bound (n a unit
+ * vector) costs nv k per addition, k active. Every iterate solves the KKT
  * system of its active set exactly, so the result is the QP's exact solution
  * (to rounding). Between solves the active set and its factorisation are kept
  * (only q and the bounds change in MPC): the next solve starts from that set.
@@ -33,7 +36,7 @@ typedef double kqp_real;
 #define KQP_ITER_LIMIT (-4)
 #define KQP_NOT_FINITE (-8)
 
-#define KQP_MEM_REALS(nv, nr) (2 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)))
+#define KQP_MEM_REALS(nv, nr) (3 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)))
 #define KQP_MEM_INTS(nv, nr) (2 * (size_t)(nv) + ((size_t)(nv) + (nr)))
 
 typedef struct {
@@ -49,7 +52,8 @@ typedef struct {
      * stage earlier (the last stage keeping its own), instead of the set itself */
     int stage_vars, stage_rows, shift_after;
     /* workspace */
-    kqp_real *J, *R;       /* (nv, nv) each: J = L^-T Q, R upper triangular (k, k) */
+    kqp_real *J, *R;       /* (nv, nv) each: the first k columns of J = L^-T Q (J1), R upper triangular (k, k) */
+    kqp_real *Hinv;        /* (nv, nv) H^-1 = J0 J0', formed at setup */
     kqp_real *x, *d, *z, *r, *u, *tmp;
     kqp_real *slack;       /* (nv + nr) scratch */
     kqp_real *dummy;
