@@ -83,13 +83,19 @@ static void model_input(const kmpc_real *u, kmpc_real *um)
 }
 
 /* ------------------------------------------------------------------ filter */
-/* y (rows) += A x with A column-major (rows, cols): every column is one vectorised multiply-add
- * (restrict, and no test for a zero x[j]: together they halved the time of these loops) */
+/* y (rows) += A x with A column-major (rows, cols): vectorised multiply-adds down the columns
+ * (restrict, and no test for a zero x[j]: together they halved the time of these loops), four
+ * columns per pass so that y is loaded and stored once per four columns */
 static void gemv_cols(const kmpc_real *restrict A, int rows, int cols, const kmpc_real *restrict x,
                       kmpc_real *restrict y)
 {
-    int i, j;
-    for (j = 0; j < cols; ++j) {
+    int i, j = 0;
+    for (; j + 4 <= cols; j += 4) {
+        const kmpc_real *c0 = A + (size_t)j * rows, *c1 = c0 + rows, *c2 = c1 + rows, *c3 = c2 + rows;
+        kmpc_real x0 = x[j], x1 = x[j + 1], x2 = x[j + 2], x3 = x[j + 3];
+        for (i = 0; i < rows; ++i) y[i] += (c0[i] * x0 + c1[i] * x1) + (c2[i] * x2 + c3[i] * x3);
+    }
+    for (; j < cols; ++j) {
         const kmpc_real *col = A + (size_t)j * rows;
         kmpc_real xj = x[j];
         for (i = 0; i < rows; ++i) y[i] += col[i] * xj;

@@ -113,6 +113,21 @@ static void gemv_acc(kqp_real *restrict y, const kqp_real *restrict X, const kqp
     for (; j < ncols; ++j) axpy(y, X + (size_t)j * n, a[j], n);
 }
 
+/* a' b with four partial sums (vectorised without reassociating one long chain) */
+static kqp_real dot4(const kqp_real *restrict a, const kqp_real *restrict b, int n)
+{
+    kqp_real t0 = 0, t1 = 0, t2 = 0, t3 = 0;
+    int i = 0;
+    for (; i + 4 <= n; i += 4) {
+        t0 += a[i] * b[i];
+        t1 += a[i + 1] * b[i + 1];
+        t2 += a[i + 2] * b[i + 2];
+        t3 += a[i + 3] * b[i + 3];
+    }
+    for (; i < n; ++i) t0 += a[i] * b[i];
+    return (t0 + t1) + (t2 + t3);
+}
+
 /* r = R^-1 b for the leading k x k block of the upper-triangular R (column-major, leading dimension
  * nv): column-oriented back substitution, each step one contiguous (vectorised) column update */
 static void back_solve(const kqp_real *R, int nv, int k, const kqp_real *b, kqp_real *restrict r)
@@ -257,14 +272,14 @@ static void drop_constraint(kqp_t *s, int l)
 static void active_set_solution(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub,
                                 const kqp_real *rl, const kqp_real *ru)
 {
-    int nv = s->nv, k = s->nact, i, j;
+    int nv = s->nv, k = s->nact, i;
     kqp_real *w = s->tmp, *x = s->x;
     const kqp_real *R = s->R, *J = s->J;
     /* w = R^-T v, v_i = b_i - n_i' x_unc */
     for (i = 0; i < k; ++i) {
         int c = s->act[i] >> 1, side = s->act[i] & 1;
         kqp_real t = bound_of(s, c, side, lb, ub, rl, ru) - dot_n(s, c, side, x_unc);
-        for (j = 0; j < i; ++j) t -= R[j + (size_t)i * nv] * w[j];
+        t -= dot4(R + (size_t)i * nv, w, i);
         w[i] = t / R[i + (size_t)i * nv];
     }
     memcpy(x, x_unc, sizeof(kqp_real) * nv);
@@ -324,17 +339,16 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
      * its multipliers made non-negative by removals */
     if (s->stage_vars > 0 && s->iterations_prev > s->shift_after && s->nact > 0) shift_active_set(s);
     active_set_solution(s, x_unc, lb, ub, rl, ru);
-    for (;;) {
-        int l = -1;
-        kqp_real worst = 0;
-        for (i = 0; i < s->nact; ++i)
-            if (s->u[i] < worst) {
-                worst = s->u[i];
-                l = i;
+    for (;;) { /* every constraint with a negative multiplier dropped at once (from the last, whose
+                * removal rotates the fewest columns), then the equality problem solved again */
+        int dropped = 0;
+        for (i = s->nact - 1; i >= 0; --i)
+            if (s->u[i] < 0) {
+                if (++iter > s->max_iter) goto limit;
+                drop_constraint(s, i);
+                ++dropped;
             }
-        if (l < 0) break;
-        if (++iter > s->max_iter) goto limit;
-        drop_constraint(s, l);
+        if (!dropped) break;
         active_set_solution(s, x_unc, lb, ub, rl, ru);
     }
     for (;;) {
