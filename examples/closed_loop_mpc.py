@@ -16,7 +16,6 @@ The same step runs inside ``koopmpc reproduce`` (step 6).
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 from pathlib import Path
@@ -25,6 +24,7 @@ from koopmpc.datasets import paper_dataset
 from koopmpc.errors import NumericalWarning
 from koopmpc.experiments.closed_loop_study import StudyContext, run_closed_loop_study
 from koopmpc.experiments.observables_study import add_marker_noise
+from koopmpc.files import write_json_atomic, write_text_atomic
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays
 from koopmpc.reproduce import ReproduceConfig
@@ -73,9 +73,8 @@ def main(argv: list[str] | None = None) -> dict:
         if executor is not None:
             executor.close()
     out.mkdir(parents=True, exist_ok=True)
-    (out / "report.md").write_text(result["report"])
-    (out / "summary.json").write_text(json.dumps({k: v for k, v in result.items() if k != "report"}, indent=2,
-                                                 default=float))
+    write_text_atomic(out / "report.md", result["report"])
+    write_json_atomic(out / "summary.json", {k: v for k, v in result.items() if k != "report"})
     print(result["report"])
     print(f"total {time.perf_counter() - t0:.1f} s; results in {out}/")
     return result
