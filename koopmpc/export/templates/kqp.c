@@ -268,6 +268,55 @@ static void drop_constraint(kqp_t *s, int l)
     s->nact = k - 1;
 }
 
+/* Remove the active constraints at the positions i with gone(i) (bulk removal). One by one from the
+ * last, each drop costs a Givens rotation of two columns of J1 (4 nv flops) per later position; rebuilding
+ * J1 and R from the kept ones costs an addition each (about nv k + 3 nv flops with k added so far):
+ * whichever the operation count says is cheaper is done (a set that is mostly replaced, as when a plan
+ * that alternates between its bounds moves by one stage, is rebuilt). Multipliers are to be recomputed. */
+static int rebuild_cheaper(const kqp_t *s, const int *gone)
+{
+    long drop = 0, rebuild = 0;
+    int k = s->nact, i, after = 0, kept = 0;
+    for (i = k - 1; i >= 0; --i) {
+        if (gone[i])
+            drop += 4L * s->nv * after;
+        else
+            ++after;
+    }
+    for (i = 0; i < k; ++i)
+        if (!gone[i]) rebuild += (long)s->nv * (kept++ + 3);
+    return rebuild < drop;
+}
+
+/* add the constraints codes[0..n) (2 c + side) that are not active, in order */
+static void add_all(kqp_t *s, const int *codes, int n)
+{
+    int i;
+    for (i = 0; i < n && s->nact < s->nv; ++i) {
+        int c = codes[i] >> 1, side = codes[i] & 1;
+        kqp_real dn, nz;
+        if (s->pos[c] >= 0) continue;
+        nz = step_directions(s, c, side, &dn);
+        append_constraint(s, c, side, nz, dn, 0); /* a dependent one is not added */
+    }
+}
+
+/* remove the active constraints at the positions i with gone[i], the cheaper way (rebuild_cheaper) */
+static void remove_active(kqp_t *s, const int *gone)
+{
+    int i, n = 0;
+    if (rebuild_cheaper(s, gone)) {
+        int *kept = s->list; /* free here */
+        for (i = 0; i < s->nact; ++i)
+            if (!gone[i]) kept[n++] = s->act[i];
+        kqp_cold(s);
+        add_all(s, kept, n);
+        return;
+    }
+    for (i = s->nact - 1; i >= 0; --i)
+        if (gone[i]) drop_constraint(s, i);
+}
+
 /* x and multipliers of the equality problem on the current active set */
 static void active_set_solution(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub,
                                 const kqp_real *rl, const kqp_real *ru)
@@ -293,6 +342,7 @@ static void shift_active_set(kqp_t *s)
 {
     int nv = s->nv, nc = s->nv + s->nr, m = s->stage_vars, rr = s->stage_rows, N = nv / m, n = 0, i;
     kqp_real *want = s->slack; /* per constraint: 0, or 1 + side in the shifted set */
+    int *gone = s->list + nc;  /* per active position: not in the shifted set */
     for (i = 0; i < nc; ++i) want[i] = 0;
     for (i = 0; i < s->nact; ++i) {
         int c = s->act[i] >> 1, side = s->act[i] & 1, k;
@@ -306,16 +356,13 @@ static void shift_active_set(kqp_t *s)
             if (k == N - 2 && want[c] == 0) want[c] = 1 + side, s->list[n++] = 2 * c + side;
         }
     }
-    for (i = s->nact - 1; i >= 0; --i) {
-        int c = s->act[i] >> 1, side = s->act[i] & 1;
-        if (want[c] != 1 + side) drop_constraint(s, i);
-    }
-    for (i = 0; i < n && s->nact < nv; ++i) {
-        int c = s->list[i] >> 1, side = s->list[i] & 1;
-        if (s->pos[c] >= 0) continue;
-        kqp_real dn, nz = step_directions(s, c, side, &dn);
-        append_constraint(s, c, side, nz, dn, 0); /* a dependent one is not added */
-    }
+    for (i = 0; i < s->nact; ++i) gone[i] = want[s->act[i] >> 1] != 1 + (s->act[i] & 1);
+    if (rebuild_cheaper(s, gone))
+        kqp_cold(s); /* then all of the shifted set is added */
+    else
+        for (i = s->nact - 1; i >= 0; --i)
+            if (gone[i]) drop_constraint(s, i);
+    add_all(s, s->list, n);
 }
 
 int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub, const kqp_real *rl,
@@ -341,14 +388,15 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
     active_set_solution(s, x_unc, lb, ub, rl, ru);
     for (;;) { /* every constraint with a negative multiplier dropped at once (from the last, whose
                 * removal rotates the fewest columns), then the equality problem solved again */
-        int dropped = 0;
-        for (i = s->nact - 1; i >= 0; --i)
-            if (s->u[i] < 0) {
-                if (++iter > s->max_iter) goto limit;
-                drop_constraint(s, i);
-                ++dropped;
-            }
+        int dropped = 0, *gone = s->list + nc;
+        for (i = 0; i < s->nact; ++i) {
+            gone[i] = s->u[i] < 0;
+            dropped += gone[i];
+        }
         if (!dropped) break;
+        iter += dropped;
+        if (iter > s->max_iter) goto limit;
+        remove_active(s, gone);
         active_set_solution(s, x_unc, lb, ub, rl, ru);
     }
     for (;;) {
@@ -439,7 +487,7 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
     s->status = KQP_SOLVED;
     return s->status;
 limit:
-    s->iterations = iter - 1;
+    s->iterations = s->max_iter; /* the budget was spent */
     s->status = KQP_ITER_LIMIT;
     kqp_cold(s);
     return s->status;

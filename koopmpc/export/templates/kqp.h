@@ -37,7 +37,7 @@ typedef double kqp_real;
 #define KQP_NOT_FINITE (-8)
 
 #define KQP_MEM_REALS(nv, nr) (3 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)))
-#define KQP_MEM_INTS(nv, nr) (2 * (size_t)(nv) + ((size_t)(nv) + (nr)))
+#define KQP_MEM_INTS(nv, nr) ((size_t)(nv) + 3 * ((size_t)(nv) + (nr)))
 
 typedef struct {
     int nv, nr;
@@ -59,7 +59,7 @@ typedef struct {
     kqp_real *dummy;
     int *act;              /* (nv) active constraints: 2 * index + side (side 1: upper) */
     int *pos;              /* (nv + nr) position in act, or -1 */
-    int *list;             /* (nv) scratch */
+    int *list;             /* (2 (nv + nr)) scratch */
     int nact;
     /* outcome of the last solve */
     int status, iterations, iterations_prev;
