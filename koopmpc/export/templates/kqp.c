@@ -403,6 +403,7 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
         /* the most violated inactive constraint */
         int c, p = -1, ps = 0;
         kqp_real smin = -s->tol, sp;
+        /* (an unbounded side, +-1e30 or beyond, has a slack of about 1e30: never the most violated) */
         for (c = 0; c < nc; ++c) {
             kqp_real lo, hi, ax;
             if (s->pos[c] >= 0) continue;
@@ -415,12 +416,12 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                 hi = ru[c - nv];
                 ax = dot_n(s, c, 0, x);
             }
-            if (lo > -KQP_INF && ax - lo < smin) {
+            if (ax - lo < smin) {
                 smin = ax - lo;
                 p = c;
                 ps = 0;
             }
-            if (hi < KQP_INF && hi - ax < smin) {
+            if (hi - ax < smin) {
                 smin = hi - ax;
                 p = c;
                 ps = 1;
