@@ -129,17 +129,54 @@ static kqp_real dot4(const kqp_real *restrict a, const kqp_real *restrict b, int
 }
 
 /* r = R^-1 b for the leading k x k block of the upper-triangular R (column-major, leading dimension
- * nv): column-oriented back substitution, each step one contiguous (vectorised) column update */
+ * nv): back substitution four rows at a time, the entries above them updated in one pass over four
+ * contiguous columns (vectorised; r is loaded and stored once per four columns) */
 static void back_solve(const kqp_real *R, int nv, int k, const kqp_real *b, kqp_real *restrict r)
 {
-    int i, j;
-    for (i = 0; i < k; ++i) r[i] = b[i];
-    for (i = k - 1; i >= 0; --i) {
+    int i = k - 1, j;
+    for (j = 0; j < k; ++j) r[j] = b[j];
+    for (; i >= 3; i -= 4) {
+        const kqp_real *restrict c0 = R + (size_t)(i - 3) * nv, *restrict c1 = c0 + nv, *restrict c2 = c1 + nv,
+                       *restrict c3 = c2 + nv;
+        kqp_real r3 = r[i] / c3[i], r2, r1, r0;
+        r2 = (r[i - 1] - c3[i - 1] * r3) / c2[i - 1];
+        r1 = (r[i - 2] - c3[i - 2] * r3 - c2[i - 2] * r2) / c1[i - 2];
+        r0 = (r[i - 3] - c3[i - 3] * r3 - c2[i - 3] * r2 - c1[i - 3] * r1) / c0[i - 3];
+        r[i] = r3;
+        r[i - 1] = r2;
+        r[i - 2] = r1;
+        r[i - 3] = r0;
+        for (j = 0; j < i - 3; ++j) r[j] -= (c0[j] * r0 + c1[j] * r1) + (c2[j] * r2 + c3[j] * r3);
+    }
+    for (; i >= 0; --i) {
         const kqp_real *restrict col = R + (size_t)i * nv;
         kqp_real ri = r[i] / col[i];
         r[i] = ri;
         for (j = 0; j < i; ++j) r[j] -= col[j] * ri;
     }
+}
+
+/* w = R^-T v for the leading k x k block (R' lower triangular): four entries at a time, their dot
+ * products with the entries already solved in one pass over four contiguous columns */
+static void forward_solve(const kqp_real *R, int nv, int k, const kqp_real *v, kqp_real *restrict w)
+{
+    int i = 0, j;
+    for (; i + 4 <= k; i += 4) {
+        const kqp_real *restrict c0 = R + (size_t)i * nv, *restrict c1 = c0 + nv, *restrict c2 = c1 + nv,
+                       *restrict c3 = c2 + nv;
+        kqp_real t0 = 0, t1 = 0, t2 = 0, t3 = 0;
+        for (j = 0; j < i; ++j) {
+            t0 += c0[j] * w[j];
+            t1 += c1[j] * w[j];
+            t2 += c2[j] * w[j];
+            t3 += c3[j] * w[j];
+        }
+        w[i] = (v[i] - t0) / c0[i];
+        w[i + 1] = (v[i + 1] - t1 - c1[i] * w[i]) / c1[i + 1];
+        w[i + 2] = (v[i + 2] - t2 - c2[i] * w[i] - c2[i + 1] * w[i + 1]) / c2[i + 2];
+        w[i + 3] = (v[i + 3] - t3 - c3[i] * w[i] - c3[i + 1] * w[i + 1] - c3[i + 2] * w[i + 2]) / c3[i + 3];
+    }
+    for (; i < k; ++i) w[i] = (v[i] - dot4(R + (size_t)i * nv, w, i)) / R[i + (size_t)i * nv];
 }
 
 /* Goldfarb-Idnani step 2(a) for the constraint (c, side) with normal n (side 1: -n): d1 = J1' n in d
@@ -327,10 +364,9 @@ static void active_set_solution(kqp_t *s, const kqp_real *x_unc, const kqp_real 
     /* w = R^-T v, v_i = b_i - n_i' x_unc */
     for (i = 0; i < k; ++i) {
         int c = s->act[i] >> 1, side = s->act[i] & 1;
-        kqp_real t = bound_of(s, c, side, lb, ub, rl, ru) - dot_n(s, c, side, x_unc);
-        t -= dot4(R + (size_t)i * nv, w, i);
-        w[i] = t / R[i + (size_t)i * nv];
+        s->r[i] = bound_of(s, c, side, lb, ub, rl, ru) - dot_n(s, c, side, x_unc);
     }
+    forward_solve(R, nv, k, s->r, w);
     memcpy(x, x_unc, sizeof(kqp_real) * nv);
     gemv_acc(x, J, w, nv, k);
     back_solve(R, nv, k, w, s->u); /* u = R^-1 w */
