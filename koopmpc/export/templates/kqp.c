@@ -191,9 +191,12 @@ static kqp_real step_directions(kqp_t *s, int c, int side, kqp_real *dn)
     const kqp_real *J = s->J, *Hinv = s->Hinv;
     kqp_real *restrict d = s->d, *restrict z = s->z, *restrict nd = s->tmp, sg = side ? -1 : 1, nz;
     if (c < nv) {
-        const kqp_real *hc = Hinv + (size_t)c * nv;
+        const kqp_real *restrict hc = Hinv + (size_t)c * nv;
         for (j = 0; j < k; ++j) d[j] = sg * J[c + (size_t)j * nv];
-        for (i = 0; i < nv; ++i) z[i] = sg * hc[i];
+        if (side)
+            for (i = 0; i < nv; ++i) z[i] = -hc[i];
+        else
+            memcpy(z, hc, sizeof(kqp_real) * nv);
         *dn = hc[c];
     } else {
         int r = c - nv, q;
@@ -261,7 +264,8 @@ static int append_constraint(kqp_t *s, int c, int side, kqp_real nz, kqp_real dn
     h = KQP_SQRT(nz);
     for (j = 0; j < k; ++j) R[j + (size_t)k * nv] = s->d[j];
     R[k + (size_t)k * nv] = h;
-    for (j = 0; j < nv; ++j) col[j] = z[j] / h;
+    h = 1 / h;
+    for (j = 0; j < nv; ++j) col[j] = z[j] * h;
     s->act[k] = 2 * c + side;
     s->u[k] = mult;
     s->pos[c] = k;
