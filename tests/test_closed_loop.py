@@ -139,6 +139,37 @@ def test_noise_model_of_an_exact_model():
     assert nm_red.reconstruction_variance[0] == pytest.approx(0.0, abs=1e-20)
 
 
+@pytest.mark.parametrize("moving", [False, True])
+def test_an_input_delay_lift_controls_a_plant_with_dead_time(moving):
+    """``y+ = 0.9 y + 0.1 u_{t-1}`` (one sample of dead time) is exact in ``Delays(1, input_delays=2)``:
+    the controller with the default weights reaches a constant target exactly and follows a
+    sinusoid with preview to within 1e-4 (amplitude 0.3)."""
+    import warnings
+
+    from koopmpc import fit_hdmd
+    from koopmpc.errors import NumericalWarning
+
+    rng = np.random.default_rng(0)
+    U = rng.uniform(-1.0, 1.0, (400, 1))
+    Y = np.zeros((400, 1))
+    for t in range(2, 400):
+        Y[t] = 0.9 * Y[t - 1] + 0.1 * U[t - 2]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)  # y_t is exactly 0.9 y_{t-1} + 0.1 u_{t-2}: rank deficient
+        model = fit_hdmd(Dataset(Y, U, 0.1), Delays(1, input_delays=2))
+    ctrl = KoopmanController(model, input_map=InputMap.box([-5.0], [5.0]), horizon=15, S=1e-4, process_noise=1e-8,
+                             marker_noise_mm=1e-3)
+    ref = (lambda t: np.array([0.5 + 0.3 * np.sin(t)])) if moving else (lambda t: np.array([0.7]))
+    ctrl.reset(np.zeros((2, 1)), np.zeros((2, 1)), u_held=[0.0])
+    y, held = 0.0, [0.0, 0.0]
+    errors = []
+    for k in range(1, 200):
+        y = 0.9 * y + 0.1 * held[-2]
+        held.append(float(ctrl.step(np.array([y]), ref)[0]))
+        errors.append(abs(y - ref(k * 0.1)[0]))
+    assert max(errors[100:]) < (1e-4 if moving else 1e-9)
+
+
 def test_arm_controller_uses_the_noise_model_and_the_valves_play():
     model = KoopmanModel(0.9 * np.eye(2), np.full((2, 3), 0.1), np.eye(2), dt=1.0 / 30.0, observables=Identity())
     nm = NoiseModel(process_noise=1e-6 * np.eye(2), reconstruction_variance=np.array([0.0, 4.0]))

@@ -85,6 +85,33 @@ def test_preview_tracks_a_reachable_trajectory_exactly(kind):
     assert max(errors[80:]) < tol
 
 
+def test_default_command_weight_leaves_a_ramp_on_an_integrator_unbiased():
+    """``x+ = x + 0.1 u``: the only steady-state input is 0, the ramp ``y = 0.5 t`` needs ``u = 0.5``.
+
+    A command weight pulls the plan toward the model's steady-state input and leaves a lag; the
+    default (R = 0, the rate weight alone) follows the ramp exactly after the transient.
+    """
+    im = InputMap.box([-5.0], [5.0])
+    integrator = KoopmanModel(np.ones((1, 1)), np.full((1, 1), 0.1), np.eye(1), dt=0.1, observables=Identity())
+
+    def run(**kw) -> tuple[float, float]:
+        ctrl = KoopmanController(integrator, input_map=im, horizon=20, S=1e-4, process_noise=1e-8,
+                                 marker_noise_mm=1e-3, **kw)
+        x = np.zeros(1)
+        ctrl.reset(x[None, :], u_held=[0.0])
+        errors = []
+        for k in range(1, 150):
+            u = ctrl.step(x, lambda t: np.array([0.5 * t]))
+            x = x + 0.1 * u
+            errors.append(abs(x[0] - 0.5 * (k + 1) * 0.1))
+        return max(errors[80:]), float(u[0])
+
+    err, u = run()
+    assert err < 1e-8 and u == pytest.approx(0.5, abs=1e-8)
+    err_weighted, _ = run(R=1.0)
+    assert err_weighted > 0.05  # the steady-state input 0 it is pulled toward is not the ramp's 0.5
+
+
 class PlayPlant:
     """``x+ = A x + B e`` where the effective input ``e`` follows the command through a play of +-w."""
 

@@ -38,10 +38,13 @@ __all__ = ["ControllerStatus", "KoopmanController"]
 #: Output weight per mm^2 on every marker coordinate (1 mm anywhere costs the same).
 DEFAULT_Q_PER_MM2 = 1.0
 #: Command and command-change weights per duty^2, one setting for every model (chosen once on
-#: the simulated arm, three arm seeds the models were not fitted on; ``docs/closed_loop.md``): the
-#: heavy rate weight keeps marker noise out of the commands, the light command weight leaves the
-#: offset-free loop free to reach the target (it acts like integral action).
-DEFAULT_R_PER_DUTY2 = 1e5
+#: the simulated arm, arm seeds the models were not fitted on; ``docs/closed_loop.md``): the
+#: heavy rate weight keeps marker noise out of the commands. No command weight: ``R`` pulls the
+#: plan toward the model's identified steady-state inputs, which a model with input delays gets
+#: wrong by 0.17 duty RMS along a moving target (the 10-delay model by 0.05) -- with R = 1e5 its
+#: closed loop stops 12-17 mm short of a pose, with R = 0 within 0.5 mm. ``S > 0`` keeps the QP
+#: strictly convex without it.
+DEFAULT_R_PER_DUTY2 = 0.0
 DEFAULT_S_PER_DUTY2 = 1e6
 #: MPC horizon (samples; 1 s at 30 Hz).
 DEFAULT_HORIZON = 30
@@ -117,7 +120,8 @@ class KoopmanController:
         Output weight (per output unit squared; default 1 per mm^2 on every coordinate).
     R, S : float or array_like, optional
         Weights of the command's distance from the steady-state input and of its change per
-        sample (per duty^2; defaults 1e5 and 1e6, the same for every model).
+        sample (per duty^2; defaults 0 and 1e6, the same for every model). With both 0 the QP
+        is only semidefinite (the MPC adds a tiny ridge and warns).
     solver : str or QPSolver, optional
         QP backend (default DAQP on the condensed QP).
     du_max : float or array_like, optional

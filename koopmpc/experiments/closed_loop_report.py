@@ -16,6 +16,8 @@ from koopmpc.experiments.poses import STEADY_WINDOW_S, model_label, write_rows_c
 #: The targets of the closed loop (mm, ms) the report checks.
 TARGET_STEADY_STATE_MM = 1.0
 TARGET_TRACKING_MM = 3.5
+#: Model key of the moving target's judged runs (the study's input-delay lifting), else ``"full"``.
+TRACKING_MODEL = "input_delays"
 TARGET_SIDE_LOAD_MM = 1.5
 TARGET_STEP_MS = 1.0
 
@@ -95,8 +97,10 @@ def _targets(summary: Mapping[str, Any], keys: Sequence[str], tracking: Mapping[
                 a, b = e[cl].get(k), e[ol].get(k)
                 if a is not None and b is not None:
                     rms_cases[f"{p}/{k}/{arm}"] = {"closed_mm": a, "open_mm": b, "met": bool(a <= b)}
-    track = {key: v["rms_after_mm"] for key, v in tracking.get("runs", {}).items()
-             if key.startswith("closed_loop_mpc/full/")}
+    # the target is judged with the lifting the selection chooses (input delays) when the study ran it
+    runs = tracking.get("runs", {})
+    track_model = TRACKING_MODEL if any(k.startswith(f"closed_loop_mpc/{TRACKING_MODEL}/") for k in runs) else "full"
+    track = {key: v["rms_after_mm"] for key, v in runs.items() if key.startswith(f"closed_loop_mpc/{track_model}/")}
     load = push.get("runs", {}).get("closed_loop_mpc", {}).get("steady_state_mm")
     step_ms = by_model.get("full", {}).get("step_us", float("nan")) / 1e3
     finite_ss = [v for v in full_ss.values() if v is not None]
@@ -105,7 +109,8 @@ def _targets(summary: Mapping[str, Any], keys: Sequence[str], tracking: Mapping[
         "full_steady_state_met": bool(finite_ss) and all(v <= TARGET_STEADY_STATE_MM for v in finite_ss),
         "rms_cases": rms_cases, "rms_met": all(v["met"] for v in rms_cases.values()),
         "rms_failed": [k for k, v in rms_cases.items() if not v["met"]],
-        "tracking_mm": track, "tracking_met": bool(track) and all(v <= TARGET_TRACKING_MM for v in track.values()),
+        "tracking_model": track_model, "tracking_mm": track,
+        "tracking_met": bool(track) and all(v <= TARGET_TRACKING_MM for v in track.values()),
         "side_load_mm": load, "side_load_met": load is not None and load <= TARGET_SIDE_LOAD_MM,
         "violations": violations, "step_ms_full": step_ms, "step_met": bool(step_ms <= TARGET_STEP_MS),
     }
@@ -211,7 +216,7 @@ def _plot_tip_paths(tracking: Mapping[str, Any], path: Path) -> Path:
         ax.plot(traj[:, -3], traj[:, -2], color="k", lw=2.0, label="target")
         mine = [r for r in runs if r.arm == arm]
         open_loop = [r for r in mine if r.name.startswith("open_loop_lqr")]
-        shown = [r for r in mine if not r.name.startswith("open_loop_lqr")]
+        shown = [r for r in mine if not r.name.startswith("open_loop_lqr") and "_R=" not in r.name]
         if open_loop:  # the best open-loop LQR only (the others leave the picture)
             shown.append(min(open_loop, key=lambda r: r.error_after(float(r.t[-1]) / 4)))
         for i, r in enumerate(shown):
@@ -278,10 +283,12 @@ def _animations(ctx: Any, out: Path, runs: Sequence[ClosedLoopRun], tracking: Ma
                             out / "closed_loop_pose.gif", target=cl.y_ref,
                             title="static pose, mismatched arm (tip 50 g, muscles 15% weaker)")
         figs["animation_pose"] = ctx.figure("closed_loop_animation_pose", path)
-    tr = [r for r in tracking.get("runs", []) if r.arm == "nominal" and r.model == "full"
-          and r.name in ("closed_loop_mpc", "closed_loop_mpc_no_preview", "feed_forward")]
+    tr = [r for r in tracking.get("runs", []) if r.arm == "nominal" and (
+        (r.model == "full" and r.name in ("closed_loop_mpc", "feed_forward"))
+        or (r.model == TRACKING_MODEL and r.name == "closed_loop_mpc"))]
     if tr:
-        path = animate_runs({r.name.replace("_", " "): r for r in tr}, out / "closed_loop_tracking.gif",
+        path = animate_runs({f"{r.name.replace('_', ' ')} ({r.model.replace('_', ' ')})": r for r in tr},
+                            out / "closed_loop_tracking.gif",
                             target=tracking["trajectory"], title="moving target, nominal arm")
         figs["animation_tracking"] = ctx.figure("closed_loop_animation_tracking", path)
     return figs
@@ -347,7 +354,7 @@ def _report(
         f"{sum(v['met'] for v in targets['rms_cases'].values())} of {len(targets['rms_cases'])} cases"
         + (f" (not: {', '.join(targets['rms_failed'])})" if targets["rms_failed"] else "")
         + f" | {_yes(targets['rms_met'])} |",
-        "| moving target with preview <= 3.5 mm RMS | "
+        f"| moving target with preview <= 3.5 mm RMS ({targets['tracking_model'].replace('_', ' ')} model) | "
         + ", ".join(f"{k.split('/')[-1]} {_fmt(v, 1)}" for k, v in targets["tracking_mm"].items())
         + f" mm | {_yes(targets['tracking_met'])} |",
         f"| 0.1 N side load rejected to <= 1.5 mm | {_fmt(targets['side_load_mm'], 2)} mm | "
@@ -397,7 +404,10 @@ def _report(
             f"of {tracking['tip_path_extent_mm'][0]:.0f} x {tracking['tip_path_extent_mm'][1]:.0f} mm. Closed loop "
             "with reference preview (the next 30 samples of the target), and without (the current target held over "
             "the horizon); open loop: the LQR law rolled out on the model along the target, and the activation that "
-            f"drew the target (feed-forward). Errors from t = {tracking['error_from_s']:g} s on:\n",
+            f"drew the target (feed-forward). Models: the paper's 10 delays (full) and the lifting the selection "
+            "chooses (8 output and 8 input delays, fitted on the same training half: input delays); "
+            "closed loop mpc R=...: the previous command weight, which pulls the plan toward the model's "
+            f"identified steady-state inputs. Errors from t = {tracking['error_from_s']:g} s on:\n",
             "| run | model | arm | RMS marker error (mm) | RMS tip error (mm) |", "|---|---|---|---|---|",
         ]
         for key, v in tracking["runs"].items():

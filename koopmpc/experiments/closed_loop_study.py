@@ -36,6 +36,8 @@ from koopmpc.experiments.closed_loop import (
     run_tracking_open_loop,
     side_load,
 )
+from koopmpc.fit import fit_hdmd
+from koopmpc.observables import Delays
 
 __all__ = ["run_closed_loop_study"]
 
@@ -47,6 +49,14 @@ OPEN_LOOP_R_SENSITIVITY = (1e3, 1e5)
 SIDE_LOAD_MAGNITUDE_N = 0.1
 #: The previous recipe (before the play model and the rate-weighted form), for the ablation.
 PREVIOUS_WEIGHTS = {"R": 3e5, "S": 1e5, "valve_play": 0.0}
+#: The moving target also runs with the lifting :func:`koopmpc.selection.select` chooses on the
+#: training half (section 9: 8 output and 8 input delays): the recent commands in the lifted state
+#: predict the response to moving commands (1 s ahead on the verification half: 4.4 mm against
+#: the 10-delay model's 8.3 mm), fitted here on the same training half.
+TRACKING_MODEL_KEY = "input_delays"
+TRACKING_DELAYS = (8, 8)
+#: The command weight of the previous defaults (per duty^2): the ablation's and the tracking's comparison.
+PREVIOUS_R = 1e5
 
 
 @dataclass(frozen=True)
@@ -153,11 +163,11 @@ def _run_tracking_task(task: _TrackingTask) -> dict[str, Any]:
     runs: list[ClosedLoopRun] = []
     for key, model, noise in task.models:
         ctrl = arm_controller(model, noise, rest_output=task.rest_y)
+        ctrl_R = arm_controller(model, noise, rest_output=task.rest_y, R=PREVIOUS_R)
         for arm in task.arms:
-            for preview, name in ((True, "closed_loop_mpc"), (False, "closed_loop_mpc_no_preview")):
-                if not preview and key != task.models[0][0]:
-                    continue
-                run = run_pose_controller(ctrl, arm, traj, seconds, preview=preview, name=name, model_label=key)
+            for preview, name, c in ((True, "closed_loop_mpc", ctrl), (False, "closed_loop_mpc_no_preview", ctrl),
+                                     (True, f"closed_loop_mpc_R={PREVIOUS_R:g}", ctrl_R)):
+                run = run_pose_controller(c, arm, traj, seconds, preview=preview, name=name, model_label=key)
                 run.pose, run.info["preview"] = "trajectory", preview
                 runs.append(run)
             if key == task.models[0][0]:
@@ -249,6 +259,7 @@ def _ablation_cases() -> list[_Case]:
         _Case("final without the play inverse", "full", (("valve_play", 0.0),)),
         _Case("final without offset-free estimation", "full", (("offset_free", False),)),
         _Case("final with a slow disturbance (1e-3 mm^2/sample)", "full", (("disturbance_noise", 1e-3),)),
+        _Case(f"final with the previous command weight R = {PREVIOUS_R:g}", "full", (("R", PREVIOUS_R),)),
         _Case("final (defaults + the valves' play)", "full"),
     ]
 
@@ -366,8 +377,12 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
     for case in ablation + bounds:
         tasks.append(_PoseTask(case, ctx.models[case.model_key], noises[case.model_key], rest_y, pose_list,
                                _seeded_arms(nominal, mismatched, seeds), seconds, light=True))
-    track_keys = ["full"]
-    tasks.append(_TrackingTask(tuple((k, ctx.models[k], noises[k]) for k in track_keys), rest_y,
+    track_models = [("full", ctx.models["full"], noises["full"])]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        tracker = fit_hdmd(ctx.data["train"], Delays(TRACKING_DELAYS[0], input_delays=TRACKING_DELAYS[1]))
+        track_models.append((TRACKING_MODEL_KEY, tracker, noise_model(tracker, verify)))
+    tasks.append(_TrackingTask(tuple(track_models), rest_y,
                                (nominal,) if quick else arms, seconds if quick else max(24.0, seconds), 12.0,
                                lqr_R, extra_R=() if quick else tuple(R for R in OPEN_LOOP_R_SENSITIVITY if R != lqr_R)))
     push_pose = poses.get("static", pose_list[0])
