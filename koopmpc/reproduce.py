@@ -450,10 +450,11 @@ def export_report(out: str | Path, docs_dir: str | Path, *, command: str) -> Pat
     out, docs_dir = Path(out), Path(docs_dir)
     img = docs_dir / "img" / "reproduction"
     img.mkdir(parents=True, exist_ok=True)
-    for png in out.glob("*.png"):
-        write_bytes_atomic(img / png.name, png.read_bytes())
+    figures = sorted(out.glob("*.png")) + sorted(out.glob("*.gif"))  # figures and animations
+    for figure in figures:
+        write_bytes_atomic(img / figure.name, figure.read_bytes())
     text = (out / "report.md").read_text()
-    text = re.sub(r"\]\(([^)/]+\.png)\)", r"](img/reproduction/\1)", text)
+    text = re.sub(r"\]\(([^)/]+\.(?:png|gif))\)", r"](img/reproduction/\1)", text)
     lines = text.splitlines()
     lines.insert(1, f"\nThis page was written by `{command}` (the run's own `report.md`, figures copied "
                     "beside it); run the same command to regenerate it.\n")
