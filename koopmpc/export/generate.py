@@ -7,10 +7,11 @@ one controller is precomputed here and written to ``kmpc_data.h`` (sizes) and ``
 * the lift: the delay window (``Delays`` / ``Identity``), then the reduced model's projection;
   the rest output and the model's steady-state output map for channels never seen;
 * the filter: ``x+ = F x + G u`` split into exact copies (the delay shift and the constant
-  disturbance, no arithmetic) and dense rows (the ``p`` identified rows of a delay model), the
-  measurement map ``H = [C, I]`` on its nonzero columns, the full gain ``K = P H' S^-1`` and
-  ``S^-1 = (H P H' + R)^-1``, from which the exact gain of any pattern of lost markers follows
-  with a Cholesky factorisation of the lost entries' block of ``S^-1`` (``kmpc.c``);
+  disturbance, no arithmetic: runs of consecutive entries, one ``memcpy`` each) and dense rows
+  (the ``p`` identified rows of a delay model), the measurement map ``H = [C, I]`` on its
+  nonzero columns, the full gain ``K = P H' S^-1`` and ``S^-1 = (H P H' + R)^-1``, from which
+  the exact gain of any pattern of lost markers follows with a Cholesky factorisation of the
+  lost entries' block of ``S^-1`` (``kmpc.c``);
 * the MPC: the unconstrained minimiser of the condensed QP, ``-H^-1 q``, as one matrix
   ``W = -H^-1 [q_z q_y q_u]`` and vector ``w0 = -H^-1 q_0`` (so the linear term and the first
   solve of the QP are one matrix-vector product), the solver's factor ``L^-T`` of ``H = L L'``,
@@ -133,6 +134,11 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
     dense = np.flatnonzero(~copy)
     h_cols = np.flatnonzero(H.any(axis=0))
     f_cols = np.flatnonzero(F[dense].any(axis=0))
+    # the copies as runs of consecutive entries (the delay shift is a few blocks: one memmove each)
+    breaks = np.flatnonzero((np.diff(copy_dst) != 1) | (np.diff(copy_src) != 1)) + 1
+    run_start = np.concatenate([[0], breaks]).astype(int) if copy_dst.size else np.zeros(0, int)
+    run_len = np.diff(np.concatenate([run_start, [copy_dst.size]])).astype(int)
+    f_contiguous = bool(f_cols.size) and bool(np.all(np.diff(f_cols) == 1))
 
     # the model's steady-state output for a held input (channels never seen at reset)
     Xss, *_ = np.linalg.lstsq(np.eye(n) - A, B, rcond=None)
@@ -160,13 +166,15 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "NDELAYS": lift["n_delays"], "INPUT_DELAYS": lift["input_delays"],
         "NBASE": (lift["n_delays"] + 1) * p + lift["input_delays"] * mb,
         "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
-        "NCOPY": int(copy_dst.size), "NHCOLS": int(h_cols.size), "NFCOLS": int(f_cols.size),
+        "NCOPY": int(copy_dst.size), "NCOPYRUNS": int(run_start.size), "NHCOLS": int(h_cols.size),
+        "NFCOLS": int(f_cols.size), "F_CONTIGUOUS": int(f_contiguous),
         "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc),
         "PLAY": int(play > 0), "PREVIEW": int(bool(preview)),
     }  # fmt: skip
     real, integer = "kqp_real", "int"
     arrays: dict[str, tuple[str, np.ndarray]] = {
-        "copy_dst": (integer, copy_dst), "copy_src": (integer, copy_src), "F_rows": (integer, dense),
+        "copy_dst": (integer, copy_dst[run_start]), "copy_src": (integer, copy_src[run_start]),
+        "copy_len": (integer, run_len), "F_rows": (integer, dense),
         "F_cols": (integer, f_cols), "F_dense": (real, F[np.ix_(dense, f_cols)].T), "G_dense": (real, G[dense].T),
         "H_cols": (integer, h_cols), "H_dense": (real, H[:, h_cols].T),
         "K": (real, K.T), "Sinv": (real, Sinv),

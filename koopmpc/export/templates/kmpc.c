@@ -106,10 +106,15 @@ static void filter_predict(kmpc_t *c, const kmpc_real *um)
 {
     int i;
     for (i = 0; i < KMPC_NDENSE; ++i) c->dense[i] = 0;
-    for (i = 0; i < KMPC_NFCOLS; ++i) c->xn[i] = c->x[kmpc_F_cols[i]]; /* the columns that are not zero */
+#if KMPC_F_CONTIGUOUS /* the columns that are not zero: one range of x */
+    gemv_cols(kmpc_F_dense, KMPC_NDENSE, KMPC_NFCOLS, c->x + kmpc_F_cols[0], c->dense);
+#else
+    for (i = 0; i < KMPC_NFCOLS; ++i) c->xn[i] = c->x[kmpc_F_cols[i]];
     gemv_cols(kmpc_F_dense, KMPC_NDENSE, KMPC_NFCOLS, c->xn, c->dense);
+#endif
     gemv_cols(kmpc_G_dense, KMPC_NDENSE, KMPC_MB, um, c->dense);
-    for (i = 0; i < KMPC_NCOPY; ++i) c->xn[kmpc_copy_dst[i]] = c->x[kmpc_copy_src[i]];
+    for (i = 0; i < KMPC_NCOPYRUNS; ++i) /* the delay shift and the constant disturbance: runs of copies */
+        memcpy(c->xn + kmpc_copy_dst[i], c->x + kmpc_copy_src[i], sizeof(kmpc_real) * (size_t)kmpc_copy_len[i]);
     for (i = 0; i < KMPC_NDENSE; ++i) c->xn[kmpc_F_rows[i]] = c->dense[i];
     memcpy(c->x, c->xn, sizeof(c->x));
 }
@@ -351,11 +356,14 @@ static int step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, const kmp
         filter_predict(c, um);
     }
     if (filter_correct(c, y) < 0) return c->status.code = KMPC_ERR_NUMERICAL;
-    for (j = 0; j < KMPC_NA; ++j)
-        if (!kmpc_finite(c->x[j])) {
+    {
+        int bad = 0; /* one branch-free pass (vectorised) over the state */
+        for (j = 0; j < KMPC_NA; ++j) bad |= !(c->x[j] < KMPC_BIG && c->x[j] > -KMPC_BIG);
+        if (bad) {
             if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
             return c->status.code = KMPC_ERR_NUMERICAL;
         }
+    }
     /* 2.-3. MPC on the tracked output y_ref - d */
     for (j = 0; j < KMPC_P; ++j) yt[j] = y_ref[j];
 #if KMPC_DIST == 1
