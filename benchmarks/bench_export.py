@@ -1,9 +1,9 @@
 """The exported C controller's step (filter + MPC) beside the Python controller's, at the arm's sizes.
 
 Cases: the paper's 10-delay model size (n = 495 lifted states, p = 45 outputs, m = 3 valve
-commands) and a reduced size (n = 35), both at horizon N = 30 with the tuned weights
-(:class:`koopmpc.control.KoopmanController`'s defaults: Q = 1 per mm^2, R = 3e5, S = 1e5 per
-duty^2, offset-free steady-state filter, valves in [0.3, 0.85]). The models are the synthetic
+commands) and a reduced size (n = 35), both at horizon N = 30 with
+:class:`koopmpc.control.KoopmanController`'s default weights (Q per mm^2, R and S per duty^2:
+see its docstring), offset-free steady-state filter, valves in [0.3, 0.85]. The models are the synthetic
 arm-shaped ones of ``bench_mpc.py``, used as their own plant with process noise, 0.1 mm marker
 noise and 10% lost markers. Two target schedules, switched every 50 steps:
 
