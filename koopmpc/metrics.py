@@ -1,10 +1,13 @@
-"""Prediction error metrics: the paper's one-step e_RMS and robust companions.
+"""Error metrics: the paper's one-step e_RMS and robust companions, and the marker error of a pose.
 
 The paper scores a model by the per-sample ratio
 ``e_i = ||y+_pred - y+_actual|| / ||y+_actual - y_i||`` and its RMS over samples. The ratio
 divides by the motion of one sample, so near-stationary samples (and marker noise) dominate it;
 :class:`OneStepError` therefore also reports the aggregate ratio of sums
 ``sqrt(sum ||err||^2 / sum ||motion||^2)`` and the median of the per-sample ratios.
+
+:func:`marker_error_mm` is the paper's error of the LQR pose experiments (Figs. staticLQRpose,
+transientLQRpose): RMS over the markers of each marker's distance to its target.
 """
 
 from __future__ import annotations
@@ -14,11 +17,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from koopmpc._validation import as_array, positive_int
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
 
 if TYPE_CHECKING:  # pragma: no cover
     from koopmpc.model import KoopmanModel
+
+__all__ = ["OneStepError", "marker_error_mm", "one_step_error", "reconstruct"]
 
 
 @dataclass(frozen=True)
@@ -149,3 +155,41 @@ def reconstruct(model: KoopmanModel, episode: Dataset, *, start: int | None = No
         raise KoopmpcError(f"the history before start={start} contains NaN; choose another start")
     y_pred = model.simulate(z0, u[start : y.shape[0] - 1])
     return np.arange(start, y.shape[0]), y_pred
+
+
+def marker_error_mm(Y: np.ndarray, y_ref: np.ndarray, *, coords_per_marker: int | None = None) -> np.ndarray:
+    """Per-sample marker error: RMS over markers of each marker's distance to its target, mm.
+
+    ``e(t) = sqrt(mean_k ||Y_k(t) - y_ref_k||^2)`` over the markers ``k`` seen at ``t`` (paper, Figs.
+    staticLQRpose and transientLQRpose); a marker with a NaN coordinate (lost) is left out of the mean.
+
+    Parameters
+    ----------
+    Y : numpy.ndarray of shape (T, p)
+        Marker coordinates over time (mm), ``p / coords_per_marker`` markers of ``coords_per_marker``
+        coordinates each, marker after marker (``x1, y1, z1, x2, ...``); NaN marks a lost marker.
+    y_ref : numpy.ndarray of shape (p,), (1, p) or (T, p)
+        Target coordinates (mm), constant or one row per sample.
+    coords_per_marker : int, optional
+        Coordinates per marker (3 for xyz markers). Default 3 when ``p`` is a multiple of 3, else 1
+        (each output its own "marker").
+
+    Returns
+    -------
+    numpy.ndarray of shape (T,)
+        The error (mm); NaN at samples where no marker was seen.
+    """
+    Y = as_array(Y, "Y", ndim=2, allow_nan=True)
+    ref = as_array(y_ref, "y_ref", ndim=(1, 2))
+    p = Y.shape[1]
+    if ref.shape[-1] != p or (ref.ndim == 2 and ref.shape[0] not in (1, Y.shape[0])):
+        raise KoopmpcError(f"y_ref must have shape ({p},), (1, {p}) or {Y.shape} like Y, got {ref.shape}")
+    c = (3 if p % 3 == 0 else 1) if coords_per_marker is None else positive_int(coords_per_marker, "coords_per_marker")
+    if p % c:
+        raise KoopmpcError(f"coords_per_marker = {c} does not divide the {p} outputs")
+    sq = ((Y - ref) ** 2).reshape(Y.shape[0], p // c, c).sum(axis=2)
+    seen = np.isfinite(sq)
+    counts = seen.sum(axis=1)
+    total = np.where(seen, sq, 0.0).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(counts > 0, np.sqrt(total / np.maximum(counts, 1)), np.nan)

@@ -17,6 +17,7 @@ import numpy as np
 
 from koopmpc._validation import as_array
 from koopmpc.errors import KoopmpcError
+from koopmpc.metrics import marker_error_mm
 from koopmpc.plotting._common import pyplot, save_figure
 
 __all__ = ["choose_mid_transient", "plot_control_run", "plot_error_curves"]
@@ -24,12 +25,6 @@ __all__ = ["choose_mid_transient", "plot_control_run", "plot_error_curves"]
 #: Colours of the snapshots as in the paper's Fig. introFig: start purple, transient orange,
 #: final blue, target red.
 SNAPSHOT_COLORS = ("tab:purple", "tab:orange", "tab:blue", "tab:red")
-
-
-def _marker_error(Y: np.ndarray, y_ref: np.ndarray, dt: float) -> np.ndarray:
-    from koopmpc.experiments.poses import pose_error_mm
-
-    return pose_error_mm(Y, y_ref, dt)
 
 
 def plot_error_curves(
@@ -113,8 +108,8 @@ def choose_mid_transient(Y: np.ndarray) -> int:
     Y = np.asarray(Y, dtype=float)
     if Y.shape[0] < 3:
         return Y.shape[0] // 2
-    d0 = _marker_error(Y, Y[0], 1.0)
-    d1 = _marker_error(Y, Y[-1], 1.0)
+    d0 = marker_error_mm(Y, Y[0])
+    d1 = marker_error_mm(Y, Y[-1])
     score = np.nan_to_num(np.minimum(d0, d1), nan=-1.0)
     return int(np.argmax(score))
 
@@ -213,15 +208,15 @@ def plot_control_run(
     ax_u.legend(fontsize=8, ncol=U.shape[1])
     ax_u.grid(True, alpha=0.3)
 
-    err = _marker_error(Yt, ref, dt)
+    err = marker_error_mm(Yt, ref)
     ax_e.plot(t, err, color="k", lw=1.5, label="true markers" if y_true is not None else "measured markers")
     if y_true is not None:
-        ax_e.plot(t, _marker_error(Y, ref, dt), color="0.6", lw=0.8, label="measured (noisy)")
+        ax_e.plot(t, marker_error_mm(Y, ref), color="0.6", lw=0.8, label="measured (noisy)")
     if prediction is not None:
         P = as_array(prediction, "prediction", ndim=2)
         if P.shape != Y.shape:
             raise KoopmpcError(f"prediction must have shape {Y.shape}, got {P.shape}")
-        ax_e.plot(t, _marker_error(P, ref, dt), color="tab:green", ls="--", lw=1.2, label="model's prediction")
+        ax_e.plot(t, marker_error_mm(P, ref), color="tab:green", ls="--", lw=1.2, label="model's prediction")
     ax_e.axvline(t[k_mid], color=SNAPSHOT_COLORS[1], lw=0.8, ls=":")
     ax_e.set_xlabel("time (s)")
     ax_e.set_ylabel("RMS marker error (mm)")
