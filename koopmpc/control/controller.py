@@ -343,15 +343,27 @@ class KoopmanController:
             raise KoopmpcError("the controller has no history yet: call reset(y_history, u_history) first")
         t0 = time.perf_counter()
         self._k += 1
-        yy = as_array(y, "y", ndim=1, allow_nan=True)
+        # the checks at this boundary, once per step (fast path: a finite float vector of shape (p,));
+        # the filter and the MPC are then called on their unchecked paths with the same arithmetic
+        yy = np.asarray(y)
+        n_lost = 0
+        if yy.dtype != np.float64 or yy.shape != (self._p,) or not math.isfinite(yy.sum()):
+            yy = as_array(y, "y", ndim=1, allow_nan=True)
+            check_shape(yy, (self._p,), "y")
+            n_lost = int(np.count_nonzero(~np.isfinite(yy)))
         est = self.estimator
         play = self.valve_play
-        z = est.update(yy, self._M @ (self._e if play else self._u) + self._c)
-        d = est.disturbance
+        x = est._update_unchecked(yy, self._M @ (self._e if play else self._u) + self._c).copy()
+        n = est.n_lift
+        z = x[:n]
+        d = x[n:] if x.size > n else None
         t1 = time.perf_counter()
         rows = self._reference(y_ref)
         lo, hi = self.input_map.lower, self.input_map.upper
-        v = self.mpc.step(z, rows, disturbance=d)
+        if rows.shape[-1:] == (self._p,) and math.isfinite(rows.sum()) and math.isfinite(z.sum()):
+            v = self.mpc._step_unchecked(z, rows if d is None else rows - d, d)
+        else:  # the MPC's checks name what is wrong (a bad target, a diverged estimate)
+            v = self.mpc.step(z, rows, disturbance=d)
         v = np.minimum(np.maximum(v, lo), hi)  # exact, whatever the solver
         if play:
             # play inverse: the valve follows the command only beyond +-play, so ask for v +- play
@@ -369,7 +381,7 @@ class KoopmanController:
         self.status = ControllerStatus(
             solver=st.solver, success=st.success, fallback=st.fallback, iterations=st.iterations,
             step_time_s=t2 - t0, estimator_time_s=t1 - t0, mpc_time_s=t2 - t1, estimate=z, disturbance=d,
-            n_lost=int(np.count_nonzero(~np.isfinite(yy))),
+            n_lost=n_lost,
         )
         return u.copy()
 

@@ -468,6 +468,10 @@ class MPC:
         t0 = time.perf_counter()
         zz = self._vector(z, self.n_lift, "z")
         y_t, d = self._tracked(y_ref, disturbance)
+        return self._solve_checked(zz, y_t, d, t0), t0
+
+    def _solve_checked(self, zz: np.ndarray, y_t: np.ndarray, d: np.ndarray | None, t0: float) -> np.ndarray:
+        """:meth:`_solve` for validated arguments: ``zz (n,)``, tracked output ``y_t`` ``(p,)`` or ``(N, p)``."""
         qp, backend = self._instance()
         u_prev = self._u_prev
         q = qp.linear_term(zz, y_t, u_prev)
@@ -521,7 +525,7 @@ class MPC:
             fallback=fallback,
             formulation=qp.formulation,
         )
-        return U, t0
+        return U
 
     def step(self, z: Any, y_ref: Any, disturbance: Any = None) -> np.ndarray:
         """Solve the MPC problem from ``z`` and return the first move (and remember it as applied).
@@ -550,14 +554,27 @@ class MPC:
             does not raise for solver trouble.
         """
         U, t0 = self._solve(z, y_ref, disturbance)
+        return self._apply(U, t0).copy()
+
+    def _step_unchecked(self, z: np.ndarray, y_t: np.ndarray, d: np.ndarray | None) -> np.ndarray:
+        """:meth:`step` for validated arguments (the caller checked shapes and finiteness).
+
+        ``z`` float ``(n,)``; ``y_t`` the tracked output ``y_ref - d``, float ``(p,)`` or
+        ``(N, p)``; ``d`` float ``(p,)`` or None. Returns the first move (the MPC's own copy:
+        read it, do not write to it).
+        """
+        t0 = time.perf_counter()
+        return self._apply(self._solve_checked(z, y_t, d, t0), t0)
+
+    def _apply(self, U: np.ndarray, t0: float) -> np.ndarray:
+        """Remember the plan and its first move as applied; returns that move."""
         status = self.status
         # a reference-input fallback is no plan to shift: later failures fall back to it again
         self._plan = None if status.fallback == "reference_input" else U
         self._plan_age = self._plan_age + 1 if status.fallback == "shifted_plan" else 0
-        u = U[0]
-        self._u_prev = u.copy()
+        u = self._u_prev = U[0].copy()
         status.step_time_s = time.perf_counter() - t0
-        return u.copy()
+        return u
 
     def plan(self, z: Any, y_ref: Any, disturbance: Any = None) -> MPCPlan:
         """The whole optimised input sequence and predicted outputs (nothing is applied).

@@ -24,6 +24,7 @@ each helps.
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections import OrderedDict
 from typing import Any, Literal
@@ -245,6 +246,8 @@ class LiftedKalmanFilter:
         self._P_prior_ss: np.ndarray | None = None  # steady-state prior covariance, lazily
         self._gains: OrderedDict[bytes, np.ndarray] = OrderedDict()
         self._last_pattern: np.ndarray | None = None  # finite entries of the last corrected y
+        self._all_finite = np.ones(p, dtype=bool)  # that pattern when nothing was lost (read only)
+        self._all_finite.flags.writeable = False
         self._kf: Any = None
         if mode == "time_varying":
             from filterpy.kalman import KalmanFilter  # slow import (scipy.stats): only when used
@@ -574,6 +577,43 @@ class LiftedKalmanFilter:
                 stacklevel=2,
             )
         return z
+
+    def _update_unchecked(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """:meth:`update` for already validated arguments; returns the new state ``[z; d]``.
+
+        For a caller that has checked ``y`` (float, shape ``(p,)``, NaN = lost, no infinities)
+        and computed ``u`` (float, shape ``(m,)``, finite) itself, e.g.
+        :meth:`koopmpc.control.KoopmanController.step`. Same arithmetic as :meth:`update`; in
+        ``"steady_state"`` mode without the per-call checks, copies and allocations. The
+        returned array is the filter's own state (never modified in place later: every update
+        binds a new array): read it, do not write to it.
+        """
+        if self._kf is not None or not self._started:
+            self.update(y, u)
+            return self._state().copy()
+        x = self._F @ self._x + self._G @ u
+        if math.isfinite(y.sum()):  # nothing lost (the common case): the converged gain
+            innovation = y - self._H @ x
+            x = x + self._gain_full @ innovation
+            self._x, self._innovation, self._last_pattern = x, innovation, self._all_finite
+        else:
+            self._x = x
+            finite = np.isfinite(y)
+            self._innovation = np.full(self._p, np.nan)
+            if finite.any():
+                self._correct(y, finite)
+            else:
+                self._last_pattern = None
+            x = self._x
+        if not self._diverged and not math.isfinite(x.sum()) and not np.isfinite(x).all():
+            self._diverged = True  # warn once per reset
+            warnings.warn(
+                "the filter state is no longer finite: the estimate diverged (an unstable mode of A "
+                "that the available measurements do not observe, or inconsistent data); reset the filter",
+                NumericalWarning,
+                stacklevel=3,
+            )
+        return x
 
     # ------------------------------------------------------------------ internals
     def _state(self) -> np.ndarray:
