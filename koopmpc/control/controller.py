@@ -359,8 +359,8 @@ class KoopmanController:
         d = x[n:] if x.size > n else None
         t1 = time.perf_counter()
         rows = self._reference(y_ref)
-        lo, hi = self.input_map.lower, self.input_map.upper
-        if rows.shape[-1:] == (self._p,) and math.isfinite(rows.sum()) and math.isfinite(z.sum()):
+        lo, hi = self.mpc._lower, self.mpc._upper  # the input map's bounds (read only)
+        if rows.shape[-1:] == (self._p,) and math.isfinite(rows.sum()) and not est._diverged:
             v = self.mpc._step_unchecked(z, rows if d is None else rows - d, d)
         else:  # the MPC's checks name what is wrong (a bad target, a diverged estimate)
             v = self.mpc.step(z, rows, disturbance=d)
