@@ -183,9 +183,9 @@ static void forward_solve(const kqp_real *R, int nv, int k, const kqp_real *v, k
  * (k = nact entries), the dual direction r = R^-1 d1, and the primal direction
  * z = J2 J2' n = H^-1 n - J1 d1 (J J' = H^-1 for J = L^-T Q): the free columns J2 are never formed,
  * so this costs nv k instead of a reflection of the nv - k free columns. For a bound, n = e_c: d1 is
- * row c of J1 and H^-1 n column c of H^-1 (no matrix-vector product). Returns n' z (= |J2' n|^2, zero
- * when n depends on the active normals) and *dn = n' H^-1 n. */
-static kqp_real step_directions(kqp_t *s, int c, int side, kqp_real *dn)
+ * row c of J1 and H^-1 n column c of H^-1 (no matrix-vector product). r only if want_r. Returns n' z
+ * (= |J2' n|^2, zero when n depends on the active normals) and *dn = n' H^-1 n. */
+static kqp_real step_directions(kqp_t *s, int c, int side, kqp_real *dn, int want_r)
 {
     int nv = s->nv, k = s->nact, i, j;
     const kqp_real *J = s->J, *Hinv = s->Hinv;
@@ -212,7 +212,7 @@ static kqp_real step_directions(kqp_t *s, int c, int side, kqp_real *dn)
     }
     for (j = 0; j < k; ++j) nd[j] = -d[j];
     gemv_acc(z, J, nd, nv, k);
-    back_solve(s->R, nv, k, d, s->r);
+    if (want_r) back_solve(s->R, nv, k, d, s->r);
     nz = dot_n(s, c, side, z);
     return nz > 0 ? nz : 0;
 }
@@ -337,7 +337,7 @@ static void add_all(kqp_t *s, const int *codes, int n)
         int c = codes[i] >> 1, side = codes[i] & 1;
         kqp_real dn, nz;
         if (s->pos[c] >= 0) continue;
-        nz = step_directions(s, c, side, &dn);
+        nz = step_directions(s, c, side, &dn, 0); /* r: not needed to append */
         append_constraint(s, c, side, nz, dn, 0); /* a dependent one is not added */
     }
 }
@@ -476,7 +476,7 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
                 int k = s->nact, l = -1;
                 kqp_real t1 = KQP_INF, t2 = KQP_INF, t;
                 /* step 2(a): z, r (after a partial step's drop: updated, as d was rotated with J1) */
-                nz = fresh ? step_directions(s, p, ps, &dn) : directions_after_drop(s, p, ps);
+                nz = fresh ? step_directions(s, p, ps, &dn, 1) : directions_after_drop(s, p, ps);
                 fresh = 0;
                 /* step 2(b): the dual step length t1 (the first multiplier to reach zero), the primal t2 */
                 for (i = 0; i < k; ++i)
