@@ -26,6 +26,11 @@ from koopmpc.experiments.pose_selection import TargetPose
 from koopmpc.loop import run_open_loop
 from koopmpc.metrics import marker_error_mm
 
+#: The LQR's law and target (:class:`koopmpc.control.LQR`) and where the plan is clipped (:func:`run_lqr_pose`).
+Law = Literal["steady_state", "paper"]
+Target = Literal["steady_state", "equilibrium", "natural"]
+Clip = Literal["deploy", "rollout"]
+
 __all__ = [
     "ARM_SEED_OFFSET",
     "DEFAULT_Q_PER_MM2",
@@ -58,7 +63,7 @@ ARM_SEED_OFFSET = 101
 #: Variants of a run: name -> (law, target, clip). "deploy" is the main result: the paper's target
 #: z_ref (the pose in every delay slot) and procedure (rolled out unbounded, clipped when sent),
 #: with the steady-state-corrected law.
-VARIANTS: dict[str, tuple[str, str, str]] = {
+VARIANTS: dict[str, tuple[Law, Target, Clip]] = {
     "deploy": ("steady_state", "natural", "deploy"),
     "least_squares_target": ("steady_state", "steady_state", "deploy"),
     "rollout": ("steady_state", "natural", "rollout"),
@@ -353,8 +358,11 @@ def run_lqr_pose(
         warnings.simplefilter("always", NumericalWarning)
         U = controller.plan(z0, y_ref, steps, clip=clip)  # paper eq. optControl, limited to the bounds
         z_ref, u_ref = controller.target(y_ref)
-    n_clipped = controller.last_plan_info.n_clipped
-    U_raw = controller.last_plan_info.u_unclipped if clip == "deploy" else U
+    plan_info = controller.last_plan_info
+    if plan_info is None:  # pragma: no cover - plan() always records it
+        raise KoopmpcError("the LQR recorded no plan information")
+    n_clipped = plan_info.n_clipped
+    U_raw = plan_info.u_unclipped if clip == "deploy" and plan_info.u_unclipped is not None else U
     y_pred = model.simulate(z0, U @ M.T + c)  # what the model expects of the commands sent
     # how well the model holds its own target: its output there (RMS over markers, mm) and the
     # fixed-point residual |z_ref - A z_ref - B (M u_ref + c)| (lifted units)

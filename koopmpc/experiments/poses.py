@@ -125,6 +125,8 @@ def _run_task(task: _Task) -> list[tuple[str, PoseRun]] | str:
         except KoopmpcError as exc:
             return f"LQR failed: {exc}"
     im = lqr.input_map
+    if im is None:  # pragma: no cover - make_lqr always gives one
+        return "LQR failed: no input map"
     history = rest_history(task.arm_factory(), task.model.observables.history_length, im.plant_inputs(im.lower))
     out = []
     for pose in task.poses:
@@ -190,7 +192,7 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
     R0 = DEFAULT_R_PER_DUTY2
     tasks = []
     for k in keys:
-        variants = ("deploy",) if c.quick_mode else ("deploy", "least_squares_target", "rollout")
+        variants: tuple[str, ...] = ("deploy",) if c.quick_mode else ("deploy", "least_squares_target", "rollout")
         variants += ("literal",) if k == "full" else ()
         tasks.append(_Task(k, ctx.models[k], tuple(poses.values()), arm_factory, seconds, DEFAULT_Q_PER_MM2, R0,
                            variants))
@@ -207,9 +209,8 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
         # the full model's tasks first: they take longest (a Riccati solve of n = 495)
         order = sorted(range(len(tasks)), key=lambda i: -tasks[i].model.n_lift)
         done = ctx.executor.map(_run_task, [tasks[i] for i in order], desc="open-loop LQR poses")
-        outcomes = [None] * len(tasks)
-        for i, o in zip(order, done):
-            outcomes[i] = o
+        by_task = dict(zip(order, done))
+        outcomes = [by_task[i] for i in range(len(tasks))]
     elapsed = time.perf_counter() - t0
 
     runs: dict[str, dict[str, dict[str, PoseRun]]] = {}  # variant -> pose -> model -> run
