@@ -37,7 +37,7 @@ def as_array(
     """
     try:
         complex_in = dtype is float and np.iscomplexobj(value)
-        arr = None if complex_in else np.array(value, dtype=dtype, copy=True)
+        arr: np.ndarray | None = None if complex_in else np.array(value, dtype=dtype, copy=True)
     except (TypeError, ValueError) as exc:
         raise KoopmpcError(f"{name} must be numeric array-like, got {type(value).__name__}") from exc
     if arr is None:

@@ -17,6 +17,7 @@ import sys
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from koopmpc.errors import KoopmpcError
 
@@ -135,7 +136,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     spec = spectrum(model, data)
     order = spec.power.argsort()[::-1]
     png = plot_eigenvalues(spec, args.outputs.claim("eigenvalues.png"), kept=order[: args.modes])
-    summary = {"n_lift": model.n_lift, "spectral_radius": model.spectral_radius, "one_step_error": {}}
+    summary: dict[str, Any] = {"n_lift": model.n_lift, "spectral_radius": model.spectral_radius, "one_step_error": {}}
     summary["one_step_error"]["full"] = model.one_step_errors(data).as_dict()
     for n_modes in args.reduce:
         red = reduce(model, n_modes, data)
@@ -284,7 +285,7 @@ def _prepare_outputs(args: argparse.Namespace) -> None:
 
     if getattr(args, "out", None) is None or getattr(args, "list", False):
         return
-    inputs = [getattr(args, name, None) for name in getattr(args, "inputs", ())]
+    inputs: list[Any] = [getattr(args, name, None) for name in getattr(args, "inputs", ())]
     args.outputs = OutputFolder(args.out, force=getattr(args, "force", False), inputs=inputs).prepare()
 
 

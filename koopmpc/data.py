@@ -275,7 +275,7 @@ class Dataset:
         (e.g. a full disk) leaves any previous file intact (see :mod:`koopmpc.files`).
         """
         path = Path(path)
-        arrays: dict[str, np.ndarray] = {
+        arrays: dict[str, Any] = {
             "format": np.array("koopmpc.Dataset"),
             "format_version": np.array(DATASET_FORMAT_VERSION),
             "dt": np.array(self._dt),

@@ -112,6 +112,7 @@ def atomic_open(
         raise KoopmpcError(f"mode must be 'w' or 'wb', got {mode!r}")
     path = Path(path)
     fd, tmp = _temp_path(path)
+    fh: IO[Any]
     try:
         if mode == "wb":
             fh = os.fdopen(fd, "wb")

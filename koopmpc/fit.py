@@ -20,7 +20,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.linalg
@@ -130,7 +130,7 @@ class HDMDAccumulator:
         views, nothing lifted) and every other block costs two rank-one updates. Pairs touched
         by NaN split the episode into runs of good pairs, each summed exactly.
         """
-        obs = self.observables
+        obs = cast(Delays, self.observables)  # the Hankel fast path: plain Delays (see add_dataset)
         d, du = obs.n_delays, obs.input_delays
         p, m = self.n_outputs, self.n_inputs
         L = obs.offset
@@ -250,7 +250,7 @@ class HDMDAccumulator:
         A, B = AB[:, :n], AB[:, n:]
         if self.fit_output:
             gz = self.gram[:n, :n]
-            C = np.linalg.lstsq(gz + ridge * np.eye(n), self.cross_y, rcond=None)[0].T
+            C = np.linalg.lstsq(gz + ridge * np.eye(n), cast(np.ndarray, self.cross_y), rcond=None)[0].T
         else:
             C = np.zeros((p, n))
             C[np.arange(p), self.observables.output_indices(p, m)] = 1.0
@@ -487,7 +487,7 @@ def fit_hdmd(
             if acc is None:
                 acc = HDMDAccumulator(observables, d.n_outputs, d.n_inputs, exploit_structure)
                 dt = d.dt
-            elif not np.isclose(d.dt, dt, rtol=1e-9, atol=0.0):
+            elif not np.isclose(d.dt, cast(float, dt), rtol=1e-9, atol=0.0):
                 raise KoopmpcError(f"data[{i}].dt = {d.dt} differs from the first episode's dt = {dt}")
             acc.add_dataset(d, chunk_rows=chunk_rows, progress=bar)
     finally:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -16,7 +16,7 @@ from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, ModelFileError
 from koopmpc.files import savez_atomic
 from koopmpc.metrics import OneStepError, one_step_error
-from koopmpc.observables import Observable, observable_from_config
+from koopmpc.observables import Observable, Projected, observable_from_config
 from koopmpc.prediction import prediction_errors
 
 MODEL_FORMAT_VERSION = 1
@@ -215,7 +215,7 @@ class KoopmanModel:
         path = Path(path)
         arrays: dict[str, np.ndarray] = {}
         obs_json = json.dumps(_encode(self._observables.to_config(), arrays)) if self._observables else "null"
-        content = {
+        content: dict[str, Any] = {
             "A": self._A,
             "B": self._B,
             "C": self._C,
@@ -261,7 +261,8 @@ class KoopmanModel:
             dt = field_float(files, "dt", path, positive=True)
             config = loads_bounded(field_str(files, "observables", path))
             obs = observable_from_config(_decode(config, files)) if config is not None else None
-            model = cls(*matrices, dt, observables=obs)
+            A, B, C = matrices
+            model = cls(A, B, C, dt, observables=obs)
             fit_info = loads_bounded(field_str(files, "fit_info", path))
             if not isinstance(fit_info, dict):
                 raise ModelFileError(f"{where(path, 'fit_info')} must be a JSON object, got {type(fit_info).__name__}")
@@ -273,9 +274,7 @@ class KoopmanModel:
         return model
 
 
-def _is_projected(obs: Observable) -> bool:
-    from koopmpc.observables import Projected
-
+def _is_projected(obs: Observable) -> TypeGuard[Projected]:
     return isinstance(obs, Projected)
 
 

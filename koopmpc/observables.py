@@ -496,9 +496,9 @@ class Projected(Observable):
         # the repr prints only the shape: compare the base and every entry of the projection
         return (
             type(self) is type(other)
-            and self.base == other.base  # type: ignore[attr-defined]
-            and self.projection.shape == other.projection.shape  # type: ignore[attr-defined]
-            and bool(np.array_equal(self.projection, other.projection))  # type: ignore[attr-defined]
+            and self.base == other.base
+            and self.projection.shape == other.projection.shape
+            and bool(np.array_equal(self.projection, other.projection))
         )
 
     def __hash__(self) -> int:

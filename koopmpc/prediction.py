@@ -24,7 +24,7 @@ from __future__ import annotations
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -122,18 +122,19 @@ class PredictionErrors:
             if not np.array_equal(q.horizons, first.horizons) or not np.array_equal(q.output_range, first.output_range):
                 raise KoopmpcError(f"parts[{i}] has other horizons or another output_range than parts[0]")
         return _summarise(
-            first.horizons, first.dt, sum(q.squared_error_sum for q in parts), sum(q.n_terms for q in parts),
+            first.horizons, first.dt, cast(np.ndarray, sum(q.squared_error_sum for q in parts)),
+            cast(np.ndarray, sum(q.n_terms for q in parts)),
             np.concatenate([q.episode_rmse for q in parts]), np.concatenate([q.episode_nrmse for q in parts]),
             np.concatenate([q.n_starts for q in parts]), first.output_range,
         )
 
 
-def check_horizons(horizons: int | Sequence[int], name: str = "horizons") -> np.ndarray:
+def check_horizons(horizons: int | Sequence[int] | np.ndarray, name: str = "horizons") -> np.ndarray:
     """``1..H`` for an int ``H``, else the sorted distinct positive ints given; shape ``(H,)``."""
     if isinstance(horizons, (int, np.integer)) and not isinstance(horizons, bool):
         return np.arange(1, positive_int(horizons, name) + 1)
     try:
-        values = [positive_int(h, f"{name}[{i}]") for i, h in enumerate(horizons)]  # type: ignore[union-attr]
+        values = [positive_int(h, f"{name}[{i}]") for i, h in enumerate(horizons)]  # type: ignore[arg-type]
     except TypeError as exc:
         raise KoopmpcError(f"{name} must be a positive int or a sequence of them, got {horizons!r}") from exc
     if not values:
@@ -153,7 +154,7 @@ def range_of_outputs(data: Dataset) -> np.ndarray:
 def prediction_errors(
     model: KoopmanModel,
     data: Dataset,
-    horizons: int | Sequence[int] = 30,
+    horizons: int | Sequence[int] | np.ndarray = 30,
     *,
     stride: int = 1,
     output_range: np.ndarray | None = None,

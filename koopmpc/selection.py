@@ -37,7 +37,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -428,7 +428,8 @@ def select(
     max_lag = max((o.offset for o in delay_lifts), default=0)
     has_nan = [not np.isfinite(y).all() for y, _, _ in pieces]
 
-    sum_tasks, sum_keys = [], []
+    sum_tasks: list[_SumsTask] = []
+    sum_keys: list[tuple[Any, int]] = []  # ("window", piece) or (observable, piece)
     for i, (y, u, _) in enumerate(pieces):
         if delay_lifts and not has_nan[i]:
             sum_tasks.append(_SumsTask(y, u, dt, max_lag=max_lag))
@@ -536,8 +537,9 @@ def cross_validation_models(
     for sums in _fold_sums(accs, pieces, None):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NumericalWarning)
-            models.append(copy.deepcopy(total).subtract(sums).solve(data.dt, ridge=candidate.ridge,
-                                                                    rcond=candidate.rcond))
+            held_out = cast(HDMDAccumulator, sums)  # no validation set: every fold has its sums
+            models.append(copy.deepcopy(total).subtract(held_out).solve(data.dt, ridge=candidate.ridge,
+                                                                        rcond=candidate.rcond))
     return models
 
 

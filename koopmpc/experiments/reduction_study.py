@@ -21,12 +21,15 @@ import time
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.files import write_text_atomic
+
+if TYPE_CHECKING:  # pragma: no cover
+    from koopmpc.spectral.reduce import Method
 
 __all__ = ["BEST_METHOD", "OTHER_METHODS", "model_key", "reduce_all", "run_reduction_spectrum", "run_tradeoff"]
 
@@ -63,7 +66,8 @@ def reduce_all(model: Any, train: Any, sizes: Sequence[int], methods: Sequence[s
         for n in sizes:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", NumericalWarning)
-                out[model_key(method, n)] = reduce(model, int(n), train, method=method)
+                # reduce checks the name (one of spectral.reduce.Method)
+                out[model_key(method, n)] = reduce(model, int(n), train, method=cast("Method", method))
     return out
 
 
@@ -375,6 +379,8 @@ def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, 
         for arm in (nominal, mismatched):
             for name, pose in poses.items():
                 closed = run_pose_controller(ctrl, arm, pose, seconds, model_label=key)
+                open_ss: float | None
+                open_rms: float | None
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", NumericalWarning)
                     try:

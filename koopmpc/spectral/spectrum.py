@@ -376,12 +376,12 @@ def _eigen_decomposition(A: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     # Sort pairs/singles by decreasing magnitude, then increasing |angle|, stable.
     leaders = np.flatnonzero(partners >= np.arange(n))
     leaders = leaders[np.lexsort((np.abs(np.angle(lam[leaders])), -np.abs(lam[leaders])))]
-    order = []
-    for i in leaders:
-        order.append(i)
-        if partners[i] != i:
-            order.append(partners[i])
-    order = np.asarray(order, dtype=int)
+    order_list: list[int] = []
+    for lead in leaders:
+        order_list.append(int(lead))
+        if partners[lead] != lead:
+            order_list.append(int(partners[lead]))
+    order = np.asarray(order_list, dtype=int)
     lam, VL, VR = lam[order], VL[:, order], VR[:, order]
     new_partners = np.arange(n)
     V = np.empty((n, n), dtype=complex)
