@@ -9,7 +9,7 @@
  * J0 = L^-T of H = L L' (column-major). The method starts from the unconstrained
  * minimiser -H^-1 q and adds violated constraints one at a time, keeping the
  * multipliers of the active set non-negative. Only the active part J1 of
- * J = L^-T Q is kept (J1' n_i = R for the active normals); the step direction
+ * J = L^-T Q is kept (J1' N = R, N the active normals); the step direction
  * J2 J2' n is H^-1 n - J1 J1' n with H^-1 formed once, so a bound (n a unit
  * vector) costs nv k per addition, k active. Every iterate solves the KKT
  * system of its active set exactly, so the result is the QP's exact solution
