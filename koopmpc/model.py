@@ -13,7 +13,7 @@ from koopmpc._json import loads_bounded
 from koopmpc._loaders import field_array, field_float, field_int, field_str, read_npz, where
 from koopmpc._validation import as_array, check_shape, positive_float
 from koopmpc.data import Dataset
-from koopmpc.errors import KoopmpcError, ModelFileError
+from koopmpc.errors import KoopmpcError, ModelFileError, require
 from koopmpc.files import savez_atomic
 from koopmpc.metrics import OneStepError, one_step_error
 from koopmpc.observables import Observable, Projected, observable_from_config
@@ -199,8 +199,6 @@ class KoopmanModel:
     def to_statespace(self) -> Any:
         """A python-control discrete-time ``StateSpace`` (needs python-control: ``pip install control``,
         also part of the ``all`` extra)."""
-        from koopmpc.errors import require
-
         control = require("control", "all", "KoopmanModel.to_statespace")
         return control.ss(self._A, self._B, self._C, np.zeros((self.n_outputs, self.n_inputs)), self._dt)
 
