@@ -353,7 +353,7 @@ class KoopmanController:
             n_lost = int(np.count_nonzero(~np.isfinite(yy)))
         est = self.estimator
         play = self.valve_play
-        x = est._update_unchecked(yy, self._M @ (self._e if play else self._u) + self._c).copy()
+        x = est._update_unchecked(yy, self._M @ (self._e if play else self._u) + self._c, n_lost == 0).copy()
         n = est.n_lift
         z = x[:n]
         d = x[n:] if x.size > n else None
@@ -361,10 +361,11 @@ class KoopmanController:
         rows = self._reference(y_ref)
         lo, hi = self.mpc._lower, self.mpc._upper  # the input map's bounds (read only)
         if rows.shape[-1:] == (self._p,) and math.isfinite(rows.sum()) and not est._diverged:
+            # within the bounds (and rate limits) exactly, whatever the solver; not written to in place
             v = self.mpc._step_unchecked(z, rows if d is None else rows - d, d)
         else:  # the MPC's checks name what is wrong (a bad target, a diverged estimate)
             v = self.mpc.step(z, rows, disturbance=d)
-        v = np.minimum(np.maximum(v, lo), hi)  # exact, whatever the solver
+            v = np.minimum(np.maximum(v, lo), hi)  # exact, whatever the solver
         if play:
             # play inverse: the valve follows the command only beyond +-play, so ask for v +- play
             # in the direction the effective duty must move (and hold the command inside the band)

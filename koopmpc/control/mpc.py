@@ -513,7 +513,8 @@ class MPC:
         if self.du_max is not None and u_prev is not None:
             lo1 = np.maximum(lo1, u_prev - self.du_max)
             hi1 = np.minimum(hi1, u_prev + self.du_max)
-        U[0] = np.minimum(np.maximum(U[0], lo1), hi1)
+        u0 = U[0]
+        np.minimum(np.maximum(u0, lo1, out=u0), hi1, out=u0)
         self.status = MPCStatus(
             solver=backend.name,
             status=info.status,

@@ -578,7 +578,7 @@ class LiftedKalmanFilter:
             )
         return z
 
-    def _update_unchecked(self, y: np.ndarray, u: np.ndarray) -> np.ndarray:
+    def _update_unchecked(self, y: np.ndarray, u: np.ndarray, complete: bool | None = None) -> np.ndarray:
         """:meth:`update` for already validated arguments; returns the new state ``[z; d]``.
 
         For a caller that has checked ``y`` (float, shape ``(p,)``, NaN = lost, no infinities)
@@ -586,13 +586,14 @@ class LiftedKalmanFilter:
         :meth:`koopmpc.control.KoopmanController.step`. Same arithmetic as :meth:`update`; in
         ``"steady_state"`` mode without the per-call checks, copies and allocations. The
         returned array is the filter's own state (never modified in place later: every update
-        binds a new array): read it, do not write to it.
+        binds a new array): read it, do not write to it. ``complete``: whether every entry of
+        ``y`` is finite, if the caller knows (``None``: checked here).
         """
         if self._kf is not None or not self._started:
             self.update(y, u)
             return self._state().copy()
         x = self._F @ self._x + self._G @ u
-        if math.isfinite(y.sum()):  # nothing lost (the common case): the converged gain
+        if complete if complete is not None else math.isfinite(y.sum()):  # nothing lost: the converged gain
             innovation = y - self._H @ x
             x = x + self._gain_full @ innovation
             self._x, self._innovation, self._last_pattern = x, innovation, self._all_finite
