@@ -461,3 +461,34 @@ def test_example_script_quick_runs_on_the_arm(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "steady-state error" in proc.stdout
     assert "bound violations: 0" in proc.stdout
+
+
+def test_model_keys_names_sizes_and_order():
+    from koopmpc.experiments.model_keys import (
+        model_display_name,
+        model_label,
+        model_size,
+        pick_model_key,
+        reduced_model_keys,
+    )
+
+    assert [model_label(k) for k in ("full", "35", "balanced16", "pod")] == ["full", "35 modes", "balanced 16", "pod"]
+    assert [model_size(k) for k in ("full", "7", "balanced16")] == [None, 7, 16]
+    assert model_display_name("16", 16) == "16 modes (n=16)"
+    models = dict.fromkeys(["pod8", "16", "full", "balanced16", "7", "balanced8", "35"])
+    # full, the paper's counts in the given order, then the others by method and decreasing size
+    assert reduced_model_keys(models, (35, 16, 7, 3)) == ["full", "35", "16", "7", "balanced16", "balanced8", "pod8"]
+    assert pick_model_key(["full", "35", "7"], "16") == "7"  # |7 - 16| = 9 < |35 - 16| = 19
+    assert pick_model_key(["full", "pod8"], "16") == "pod8"
+    assert pick_model_key(["full"], "16") == "full"
+
+
+def test_write_rows_csv_union_of_columns_and_empty_cells(tmp_path):
+    import csv
+
+    from koopmpc.experiments.poses_report import write_rows_csv
+
+    path = write_rows_csv(tmp_path / "rows.csv", [{"a": 1.5, "b": None}, {"b": float("nan"), "c": [0.25, 2]}])
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows == [["a", "b", "c"], ["1.5", "", ""], ["", "", "0.25 2"]]
