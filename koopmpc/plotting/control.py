@@ -4,7 +4,7 @@ Shared by the open-loop LQR pose experiments (Figs. staticLQRpose, transientLQRp
 introFig) and the closed-loop studies. A *run* is any object with ``t (T + 1,)`` (s), ``y (T + 1, p)``
 (measured markers, mm), ``u (T, m)`` (commands) and optionally ``y_true (T + 1, p)`` (noise-free
 markers), e.g. :class:`koopmpc.loop.LoopResult` or :class:`koopmpc.experiments.poses.PoseRun`.
-Errors are computed by :meth:`koopmpc.loop.LoopResult.marker_error_mm` (RMS over markers).
+Errors are computed by :func:`koopmpc.metrics.marker_error_mm` (RMS over markers).
 """
 
 from __future__ import annotations
