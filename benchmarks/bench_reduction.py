@@ -13,13 +13,26 @@ in one run (timings on a shared machine are noisy; the ratio is steadier). The e
 controller are also timed alone.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_reduction.py [--quick]``.
+
+Side by side with another checkout of koopmpc (e.g. an older commit in a ``git worktree``):
+``PYTHONPATH=. python benchmarks/bench_reduction.py --against /tmp/perf-old [--rounds 4]``
+fits the models once, saves them, and times ``KoopmanController.step`` of the balanced-truncation
+models and the full one in alternating subprocesses (this checkout, then the other, then the
+other way round); it prints each side's median of the per-round medians, their ratio, the ratio
+full / reduced per side, and the largest difference of the commands of the two checkouts along
+the same samples.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 
@@ -87,7 +100,90 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
+def _worker(folder: str, reps: int) -> None:  # pragma: no cover - subprocess of compare()
+    """Time the saved models' controller step with whichever koopmpc is importable; JSON to stdout."""
+    import pickle
+
+    from koopmpc import KoopmanModel, NumericalWarning
+    from koopmpc.control import InputMap, KoopmanController
+
+    folder_path = Path(folder)
+    with open(folder_path / "verify.pkl", "rb") as fh:
+        verify = pickle.load(fh)  # written by compare() in the same run
+    y_all, u_all = verify.episodes[-1].y, verify.episodes[-1].u
+    y_ref = y_all[len(y_all) // 2]
+    im = InputMap.valves()
+    out = {}
+    for path in sorted(folder_path.glob("*.npz")):
+        model = KoopmanModel.load(path)
+        h = model.observables.history_length
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            ctrl = KoopmanController(model, verify, input_map=im, reconstruction_noise=False)
+            ctrl.reset(y_all[:h], np.clip(u_all[: h - 1], im.lower, im.upper))
+            span = len(y_all) - h
+            commands = [ctrl.step(y_all[h + i % span], y_ref) for i in range(200)]
+            t = _timed(lambda i, c=ctrl, h=h, s=span: c.step(y_all[h + (200 + i) % s], y_ref), reps)
+        out[path.stem] = {"n": int(model.n_lift), "median_us": float(np.median(t)),
+                          "u": np.asarray(commands).tolist()}
+    import koopmpc
+
+    out["_koopmpc"] = koopmpc.__file__
+    print(json.dumps(out))
+
+
+def compare(other: str, rounds: int = 4, reps: int = 1500) -> list[dict]:  # pragma: no cover - manual use
+    """This checkout's controller step against another checkout's, in alternating subprocesses."""
+    import pickle
+
+    models, verify = _models(False)
+    here = str(Path(__file__).resolve().parents[1])
+    keep = ("full", "balanced35", "balanced16", "balanced7")
+    med: dict[str, dict[str, list[float]]] = {"this": {}, "other": {}}
+    cmds: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as folder:
+        for key in keep:
+            models[key].save(Path(folder) / f"{key}.npz")
+        with open(Path(folder) / "verify.pkl", "wb") as fh:
+            pickle.dump(verify, fh)
+        env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+        for r in range(rounds):
+            order = [("this", here), ("other", other)]
+            for side, root in order if r % 2 == 0 else order[::-1]:
+                res = subprocess.run([sys.executable, __file__, "--worker", folder, str(reps)],
+                                     env=dict(env, PYTHONPATH=root), capture_output=True, text=True, check=True)
+                data = json.loads(res.stdout.strip().splitlines()[-1])
+                if not str(Path(data.pop("_koopmpc")).resolve()).startswith(str(Path(root).resolve())):
+                    raise RuntimeError(f"the subprocess did not import koopmpc from {root}")
+                for key, rec in data.items():
+                    med[side].setdefault(key, []).append(rec["median_us"])
+                cmds[side] = data
+    rows = []
+    for key in keep:
+        this, that = float(np.median(med["this"][key])), float(np.median(med["other"][key]))
+        du = float(np.max(np.abs(np.array(cmds["this"][key]["u"]) - np.array(cmds["other"][key]["u"]))))
+        rows.append({"case": key, "n": cmds["this"][key]["n"], "this_us": this, "other_us": that,
+                     "other_over_this": that / this, "max_abs_du": du})
+    for r in rows:
+        r["full_over_this"] = rows[0]["this_us"] / r["this_us"]
+        r["full_over_other"] = rows[0]["other_us"] / r["other_us"]
+    return rows
+
+
 if __name__ == "__main__":  # pragma: no cover - manual use
+    if "--worker" in sys.argv:
+        i = sys.argv.index("--worker")
+        _worker(sys.argv[i + 1], int(sys.argv[i + 2]))
+        sys.exit(0)
+    if "--against" in sys.argv:
+        other = sys.argv[sys.argv.index("--against") + 1]
+        rounds = int(sys.argv[sys.argv.index("--rounds") + 1]) if "--rounds" in sys.argv else 4
+        print("| model | n | other checkout (us) | this checkout (us) | other / this | full / model, other | "
+              "full / model, this | max abs du |\n|---|---|---|---|---|---|---|---|")
+        for r in compare(other, rounds):
+            print(f"| {r['case']} | {r['n']} | {r['other_us']:.1f} | {r['this_us']:.1f} | {r['other_over_this']:.2f} | "
+                  f"{r['full_over_other']:.2f} | {r['full_over_this']:.2f} | {r['max_abs_du']:.1e} |")
+        sys.exit(0)
     quick = "--quick" in sys.argv
     for row in run(quick):
         print(f"{row['case']:>12} n={row['n']:>3}  step {row['median_us']:8.1f} us (p95 {row['p95_us']:.1f})  "
