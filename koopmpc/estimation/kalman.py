@@ -555,12 +555,19 @@ class LiftedKalmanFilter:
             The updated lifted state estimate :attr:`z`.
         """
         self._state()
-        y = as_array(y, "y", ndim=1, allow_nan=True)
-        check_shape(y, (self._p,), "y")
+        yy, complete = np.asarray(y), True
+        if yy.dtype != np.float64 or yy.shape != (self._p,) or not math.isfinite(yy.sum()):
+            yy, complete = as_array(y, "y", ndim=1, allow_nan=True), None  # the full checks, named errors
+            check_shape(yy, (self._p,), "y")
+        y = yy
         if u is not None:
-            u = as_array(u, "u", ndim=(0, 1)).reshape(-1)
-            check_shape(u, (self._m,), "u")
-            self._predict(u)
+            uu = np.asarray(u)
+            if uu.dtype != np.float64 or uu.shape != (self._m,) or not math.isfinite(uu.sum()):
+                uu = as_array(u, "u", ndim=(0, 1)).reshape(-1)
+                check_shape(uu, (self._m,), "u")
+            if self._kf is None:  # steady state: the lean path, the same arithmetic
+                return self._update_unchecked(y, uu, complete)[: self._n].copy()
+            self._predict(uu)
         finite = np.isfinite(y)
         self._innovation = np.full(self._p, np.nan)
         if finite.any():
