@@ -78,10 +78,11 @@ def _measure(model, verify, reps: int) -> dict:
         ctrl.reset(y_all[:h], np.clip(u_all[: h - 1], im.lower, im.upper))
         for i in range(20):  # warm caches
             ctrl.step(y_all[h + i], y_ref)
-        step = _timed(lambda i: ctrl.step(y_all[h + 20 + i % 2000], y_ref), reps)
+        span = len(y_all) - h - 20  # samples of the episode left after the warm-up
+        step = _timed(lambda i: ctrl.step(y_all[h + 20 + i % span], y_ref), reps)
         est = ctrl.estimator
         u = np.clip(u_all[0], im.lower, im.upper)
-        update = _timed(lambda i: est.update(y_all[h + i % 2000], u), reps)
+        update = _timed(lambda i: est.update(y_all[h + i % span], u), reps)
         z, d = est.z, getattr(est, "disturbance", None)
         mpc = _timed(lambda i: ctrl.mpc.step(z, y_ref, disturbance=d), reps)
     return {"median_us": float(np.median(step)), "p95_us": float(np.percentile(step, 95)),
@@ -123,9 +124,7 @@ def _worker(folder: str, reps: int) -> None:  # pragma: no cover - subprocess of
             ctrl.reset(y_all[:h], np.clip(u_all[: h - 1], im.lower, im.upper))
             span = len(y_all) - h
             commands = [ctrl.step(y_all[h + i % span], y_ref) for i in range(200)]
-            t = _timed(lambda i, c=ctrl, h=h, s=span: c.step(y_all[h + (200 + i) % s], y_ref), reps)
-        out[path.stem] = {"n": int(model.n_lift), "median_us": float(np.median(t)),
-                          "u": np.asarray(commands).tolist()}
+        out[path.stem] = {"n": int(model.n_lift), **_measure(model, verify, reps), "u": np.asarray(commands).tolist()}
     import koopmpc
 
     out["_koopmpc"] = koopmpc.__file__
@@ -156,14 +155,17 @@ def compare(other: str, rounds: int = 4, reps: int = 1500) -> list[dict]:  # pra
                 if not str(Path(data.pop("_koopmpc")).resolve()).startswith(str(Path(root).resolve())):
                     raise RuntimeError(f"the subprocess did not import koopmpc from {root}")
                 for key, rec in data.items():
-                    med[side].setdefault(key, []).append(rec["median_us"])
+                    for part in ("median_us", "filter_median_us", "mpc_median_us"):
+                        med[side].setdefault(f"{key}.{part}", []).append(rec[part])
                 cmds[side] = data
     rows = []
     for key in keep:
-        this, that = float(np.median(med["this"][key])), float(np.median(med["other"][key]))
+        m = {f"{side}_{part}": float(np.median(med[side][f"{key}.{part}"])) for side in ("this", "other")
+             for part in ("median_us", "filter_median_us", "mpc_median_us")}
+        this, that = m["this_median_us"], m["other_median_us"]
         du = float(np.max(np.abs(np.array(cmds["this"][key]["u"]) - np.array(cmds["other"][key]["u"]))))
         rows.append({"case": key, "n": cmds["this"][key]["n"], "this_us": this, "other_us": that,
-                     "other_over_this": that / this, "max_abs_du": du})
+                     "other_over_this": that / this, "max_abs_du": du, **m})
     for r in rows:
         r["full_over_this"] = rows[0]["this_us"] / r["this_us"]
         r["full_over_other"] = rows[0]["other_us"] / r["other_us"]
@@ -178,11 +180,14 @@ if __name__ == "__main__":  # pragma: no cover - manual use
     if "--against" in sys.argv:
         other = sys.argv[sys.argv.index("--against") + 1]
         rounds = int(sys.argv[sys.argv.index("--rounds") + 1]) if "--rounds" in sys.argv else 4
-        print("| model | n | other checkout (us) | this checkout (us) | other / this | full / model, other | "
-              "full / model, this | max abs du |\n|---|---|---|---|---|---|---|---|")
+        print("| model | n | step, other (us) | step, this (us) | other / this | full / model, other | "
+              "full / model, this | max abs du | filter update other / this (us) | MPC step other / this (us) |\n"
+              "|---|---|---|---|---|---|---|---|---|---|")
         for r in compare(other, rounds):
             print(f"| {r['case']} | {r['n']} | {r['other_us']:.1f} | {r['this_us']:.1f} | {r['other_over_this']:.2f} | "
-                  f"{r['full_over_other']:.2f} | {r['full_over_this']:.2f} | {r['max_abs_du']:.1e} |")
+                  f"{r['full_over_other']:.2f} | {r['full_over_this']:.2f} | {r['max_abs_du']:.1e} | "
+                  f"{r['other_filter_median_us']:.1f} / {r['this_filter_median_us']:.1f} | "
+                  f"{r['other_mpc_median_us']:.1f} / {r['this_mpc_median_us']:.1f} |")
         sys.exit(0)
     quick = "--quick" in sys.argv
     for row in run(quick):
