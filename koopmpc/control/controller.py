@@ -373,7 +373,7 @@ class KoopmanController:
             u = np.where(v > e + self.play_deadband, v + play, np.where(v < e - self.play_deadband, v - play, self._u))
             u = np.minimum(np.maximum(u, lo), hi)
             self._e = np.minimum(np.maximum(e, u - play), u + play)
-            self.mpc.u_prev = self._e
+            self.mpc._u_prev = self._e  # within the bounds exactly (e moves toward u, both in them); never written to
         else:
             u = v
         t2 = time.perf_counter()
