@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -56,3 +57,65 @@ def test_report_embeds_existing_figures(quick_run):
     for rel in s["figures"].values():
         assert (out / rel).is_file(), rel
         assert rel in report
+
+
+# --- frozen key numbers: a change to the code that moves a reported result fails here ---------------
+# The reference is `koopmpc reproduce --quick` (seed 0) of this repository, written by
+# `python tests/test_reproduce.py --update PATH/summary.json`. A change that is meant to move a
+# number updates the reference in the same commit and says why in its message.
+REFERENCE = Path(__file__).with_name("data") / "reproduce_quick_reference.json"
+
+#: (path in summary.json, relative tolerance, absolute tolerance). Identification numbers are
+#: deterministic up to floating-point summation order across BLAS builds; closed-loop numbers go
+#: through a QP solver's active set and a 30 Hz loop, so they get a wider band.
+KEY_NUMBERS = (
+    [(f"one_step_error/delays/{d}", 0.02, 0.0) for d in (0, 1, 2, 4, 10)]
+    + [(f"one_step_error/monomials/{k}", 0.02, 0.0) for k in (1, 2, 3, 4)]
+    + [("reconstruction_rms_mm", 0.02, 0.05)]
+    + [(f"reduction/one_step/{key}/rmse", 0.05, 0.01)
+       for key in ("full", "35", "16", "7", "balanced35", "balanced16", "balanced7", "pod35", "pod16", "pod7")]
+    + [(f"poses/{pose}/{entry}/full", 0.15, 0.3) for pose in ("static", "transient")
+       for entry in ("open_loop_lqr", "closed_loop_mpc", "mismatch_open_loop_lqr", "mismatch_closed_loop_mpc")]
+    + [("selection/verify_rmse_mm_at_30/selected", 0.05, 0.05), ("selection/verify_rmse_mm_at_30/paper", 0.05, 0.05)]
+)
+
+
+def _lookup(summary: dict, path: str):
+    node = summary
+    for part in path.split("/"):
+        node = node[part]
+    return node
+
+
+def key_numbers(summary: dict) -> dict[str, float]:
+    """The frozen numbers of a quick run's summary, by path."""
+    return {path: float(_lookup(summary, path)) for path, _, _ in KEY_NUMBERS}
+
+
+def test_key_numbers_match_the_frozen_reference(quick_run):
+    _, s = quick_run
+    reference = json.loads(REFERENCE.read_text())
+    got = key_numbers(s)
+    moved = []
+    for path, rtol, atol in KEY_NUMBERS:
+        ref = reference[path]
+        if not math.isclose(got[path], ref, rel_tol=rtol, abs_tol=atol):
+            moved.append(f"{path}: {got[path]:.6g} (reference {ref:.6g}, rtol {rtol}, atol {atol})")
+    assert not moved, "reported numbers moved:\n" + "\n".join(moved)
+    assert s["bounds_violations"] == 0
+    assert s["selection"]["chosen_n_lift"] == reference["selection/chosen_n_lift"]
+
+
+if __name__ == "__main__":  # python tests/test_reproduce.py --update results/summary.json
+    import argparse
+
+    parser = argparse.ArgumentParser(description="rewrite the frozen reference from a quick run's summary.json")
+    parser.add_argument("--update", required=True, metavar="SUMMARY_JSON")
+    args = parser.parse_args()
+    summary = json.loads(Path(args.update).read_text())
+    if not summary["config"]["quick_mode"]:
+        raise SystemExit("the reference is a --quick run's summary")
+    numbers = key_numbers(summary)
+    numbers["selection/chosen_n_lift"] = summary["selection"]["chosen_n_lift"]
+    REFERENCE.write_text(json.dumps(numbers, indent=1, sort_keys=True) + "\n")
+    print(f"wrote {REFERENCE}")
