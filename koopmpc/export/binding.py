@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from koopmpc._validation import as_array, check_shape
+from koopmpc.control.controller import ControllerStatus
 from koopmpc.control.input_map import InputMap
 from koopmpc.errors import KoopmpcError
 from koopmpc.export._build import DEFAULT_CFLAGS, build_shared
@@ -30,9 +31,9 @@ class _Status(ctypes.Structure):
                 ("n_seen", ctypes.c_int), ("n_fallbacks", ctypes.c_long)]
 
 
-@dataclass
-class CControllerStatus:
-    """What the C library's last step did (the fields of :class:`koopmpc.control.ControllerStatus`).
+@dataclass(frozen=True, slots=True)
+class CControllerStatus(ControllerStatus):
+    """What the C library's last step did: :class:`koopmpc.control.ControllerStatus` and the C codes.
 
     Attributes
     ----------
@@ -53,16 +54,6 @@ class CControllerStatus:
     qp_status : str
     """
 
-    solver: str
-    success: bool
-    fallback: str | None
-    iterations: int
-    step_time_s: float
-    estimator_time_s: float
-    mpc_time_s: float
-    estimate: np.ndarray
-    disturbance: np.ndarray | None
-    n_lost: int
     code: int
     qp_status: str
 
