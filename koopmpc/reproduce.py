@@ -340,7 +340,7 @@ def _step_poses(ctx: _Context) -> None:
 
 
 def _step_closed_loop(ctx: _Context) -> None:
-    from koopmpc.experiments.closed_loop import run_closed_loop_study
+    from koopmpc.experiments.closed_loop_study import run_closed_loop_study
 
     result = run_closed_loop_study(ctx)
     for pose, entries in result["poses"].items():

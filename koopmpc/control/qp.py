@@ -38,7 +38,7 @@ from typing import Any, Literal, Protocol, runtime_checkable
 import numpy as np
 import scipy.sparse as sp
 
-from koopmpc.errors import KoopmpcError
+from koopmpc.errors import KoopmpcError, require
 
 __all__ = [
     "BACKENDS",
@@ -444,8 +444,6 @@ class CvxpySolver:
     name = "cvxpy"
 
     def __init__(self, cvxpy_solver: str = "CLARABEL", **solver_options: Any) -> None:
-        from koopmpc.errors import require
-
         require("cvxpy", "all", "the cvxpy MPC backend")
         self.cvxpy_solver = str(cvxpy_solver).upper()
         self._options = dict(solver_options)

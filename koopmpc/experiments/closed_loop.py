@@ -11,7 +11,7 @@ readings, through the library's :class:`~koopmpc.control.KoopmanController`:
 * :func:`run_pose_controller`, :func:`run_open_loop_lqr`, :func:`replay_open_loop`,
   :func:`run_tracking_open_loop`: one experiment each, returning a :class:`ClosedLoopRun` with
   its error metrics and per-sample timing; :func:`rotating_trajectory` a moving target.
-* :func:`run_closed_loop_study` (:mod:`koopmpc.experiments.closed_loop_study`): step 6 of
+* :func:`koopmpc.experiments.closed_loop_study.run_closed_loop_study`: step 6 of
   :mod:`koopmpc.reproduce`.
 
 Why these settings: ``docs/closed_loop.md``.
@@ -34,8 +34,15 @@ from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.estimation.kalman import fill_missing_history
 from koopmpc.estimation.noise import NoiseModel, noise_model
-from koopmpc.experiments.poses import STEADY_WINDOW_S
-from koopmpc.loop import LoopResult, run_open_loop
+from koopmpc.experiments.lqr_poses import (
+    STEADY_WINDOW_S,
+    count_bound_violations,
+    make_lqr,
+    pose_error_mm,
+    rest_history,
+    run_lqr_pose,
+)
+from koopmpc.loop import LoopResult, run_controller, run_open_loop
 
 __all__ = [
     "ARM_VALVE_PLAY",
@@ -48,7 +55,6 @@ __all__ = [
     "noise_model",
     "replay_open_loop",
     "rotating_trajectory",
-    "run_closed_loop_study",
     "run_open_loop_lqr",
     "run_pose_controller",
     "run_tracking_open_loop",
@@ -304,8 +310,6 @@ def _metrics(err: np.ndarray, dt: float, window_s: float = STEADY_WINDOW_S) -> t
 
 
 def _bound_violations(u: np.ndarray, valves: np.ndarray, im: InputMap) -> int:
-    from koopmpc.experiments.poses import count_bound_violations
-
     return count_bound_violations(u, valves, im)
 
 
@@ -319,8 +323,6 @@ def _mean_abs_du(u: np.ndarray) -> float:
 
 
 def _error(Y: np.ndarray, y_ref: np.ndarray) -> np.ndarray:
-    from koopmpc.experiments.poses import pose_error_mm
-
     return pose_error_mm(Y, y_ref)
 
 
@@ -358,8 +360,6 @@ def run_pose_controller(
     -------
     ClosedLoopRun
     """
-    from koopmpc.loop import run_controller
-
     seconds = positive_float(seconds, "seconds")
     y_ref, pose_name = _target(pose)
     plant = arm()
@@ -393,8 +393,6 @@ def _from_loop(res: LoopResult, name: str, pose: str, arm: str, model: str, n_li
 
 
 def _rest_history(arm: Callable[[], Any], h: int, im: InputMap, rest_output: Any) -> np.ndarray:
-    from koopmpc.experiments.poses import rest_history
-
     hist = rest_history(arm(), h, im.plant_inputs(im.lower))
     return fill_missing_history(hist, None if rest_output is None else as_array(rest_output, "rest_output", ndim=1))
 
@@ -485,8 +483,6 @@ def run_open_loop_lqr(
     ClosedLoopRun
         ``info["n_clipped"]``: plan steps clipped to the bounds.
     """
-    from koopmpc.experiments.poses import make_lqr, run_lqr_pose
-
     lqr = controller if controller is not None else make_lqr(model, **({} if R is None else {"R": R}))
     im = lqr.input_map or InputMap.valves()
     history = _rest_history(arm, model.observables.history_length, im, rest_output)
@@ -604,8 +600,6 @@ def run_tracking_open_loop(
     -------
     ClosedLoopRun
     """
-    from koopmpc.experiments.poses import make_lqr
-
     traj = as_array(trajectory, "trajectory", ndim=2)
     h = model.observables.history_length
     if U is None:
@@ -629,9 +623,3 @@ def side_load(rest_y: np.ndarray, target_y: np.ndarray, magnitude_N: float = 0.1
     side = np.array([1.0, 0.0, 0.0]) if norm < 1e-9 else side / norm
     return tuple(float(v) for v in positive_float(magnitude_N, "magnitude_N") * side)
 
-
-def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
-    """Step 6 of :mod:`koopmpc.reproduce` (:func:`koopmpc.experiments.closed_loop_study.run_closed_loop_study`)."""
-    from koopmpc.experiments.closed_loop_study import run_closed_loop_study as study
-
-    return study(ctx)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from koopmpc.control.qp import QPInfo
 from koopmpc.errors import KoopmpcError
 
 __all__ = ["KQP_STATUS", "KQPSolver"]
@@ -145,8 +146,6 @@ class KQPSolver:
             self._s.max_iter = self._max_iter
 
     def solve(self, q, l=None, u=None, warm_start=None):
-        from koopmpc.control.qp import QPInfo
-
         t0 = time.perf_counter()
         if l is not None or u is not None:
             self._set_bounds(self._l if l is None else np.asarray(l, float),

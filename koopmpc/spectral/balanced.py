@@ -23,12 +23,13 @@ still maps measurement histories straight to them.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
 import scipy.linalg
 
-from koopmpc.errors import KoopmpcError
+from koopmpc.errors import KoopmpcError, NumericalWarning
 
 #: Modes with ``|lambda| >= 1 - MARGINAL_MARGIN`` are kept exactly, not balanced.
 MARGINAL_MARGIN = 1e-3
@@ -216,10 +217,6 @@ def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarra
     pre = spla.LinearOperator((r * n, r * n), matvec=precondition, dtype=float)
     sol, status = spla.cg(op, rhs.ravel(), x0=np.asarray(P, dtype=float).ravel(), M=pre, rtol=tol, maxiter=max_iter)
     if status != 0:
-        import warnings
-
-        from koopmpc.errors import NumericalWarning
-
         warnings.warn(f"the least-squares lift did not converge in {max_iter} conjugate-gradient iterations "
                       f"(status {status}); its last iterate is used", NumericalWarning, stacklevel=3)
     L = sol.reshape(r, n)
