@@ -326,7 +326,9 @@ class Pose:
     pressures_kpa: np.ndarray
 
 
-def settled_pose(arm: HelicalArm, u: Sequence[float], *, settle_s: float = 8.0, reset: bool = True) -> Pose:
+def settled_pose(
+    arm: HelicalArm, u: Sequence[float] | np.ndarray, *, settle_s: float = 8.0, reset: bool = True
+) -> Pose:
     """Hold ``u`` for ``settle_s`` seconds (from rest if ``reset``) and return the pose reached."""
     if reset:
         arm.reset()

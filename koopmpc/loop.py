@@ -19,7 +19,7 @@ import copy
 import csv
 import inspect
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -184,7 +184,7 @@ class LoopResult:
 
     def to_npz(self, path: str | Path) -> Path:
         """Write every array (and the statuses as text) to an NPZ file, without pickle, atomically; returns the path."""
-        arrays = self._arrays()
+        arrays: dict[str, Any] = self._arrays()
         arrays["status"] = np.array([_status_text(s) for s in self.status], dtype=str)
         return savez_atomic(path, **arrays)
 
@@ -328,7 +328,7 @@ def run_closed_loop(
 
     rec = _Recorder(steps, p, io.n_commands, io.n_plant, plant)
     rec.sample(0, y0, estimator)
-    iterator = range(steps)
+    iterator: Iterable[int] = range(steps)
     if progress:
         from tqdm.auto import tqdm
 
@@ -416,7 +416,7 @@ def run_controller(
     z_hat, d_hat = [], []
     y = history[-1]
     rec.sample(0, y, None)
-    iterator = range(steps)
+    iterator: Iterable[int] = range(steps)
     if progress:
         from tqdm.auto import tqdm
 
@@ -486,7 +486,7 @@ def run_open_loop(
         _initialize(estimator, y0, y0_history, io.model_input(U[0]))
     rec = _Recorder(steps, p, io.n_commands, io.n_plant, plant, estimate=estimator is not None)
     rec.sample(0, y0, estimator)
-    iterator = range(steps)
+    iterator: Iterable[int] = range(steps)
     if progress:
         from tqdm.auto import tqdm
 

@@ -40,7 +40,7 @@ References
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -115,6 +115,7 @@ class MPCData:
         """Indices of outputs with a finite lower, and with a finite upper bound."""
         if self.y_lower is None:
             return np.zeros(0, int), np.zeros(0, int)
+        assert self.y_upper is not None  # (the MPC sets both output bounds or neither)
         return np.flatnonzero(np.isfinite(self.y_lower)), np.flatnonzero(np.isfinite(self.y_upper))
 
     def rate_limited(self) -> np.ndarray:
@@ -192,7 +193,8 @@ class ParametricQP:
     def __post_init__(self) -> None:
         self.static_bounds = self.bounds_static  # looked up every step
         # dense case: one matrix-vector product [q_z q_y q_u] @ [z; y_t; u_prev] per step
-        self._stacked = self._stacked_preview = None
+        self._stacked: np.ndarray | None = None
+        self._stacked_preview: np.ndarray | None = None
         self._p = self.q_y.shape[1]
         if not sp.issparse(self.q_z):
             u_part = [self.q_u] if self.q_u is not None else []
@@ -213,6 +215,7 @@ class ParametricQP:
                 self._stacked_preview = np.ascontiguousarray(np.hstack([self.q_z, self.q_Y, *self._u_part]))
                 self._theta_preview = np.zeros(self._stacked_preview.shape[1])
             M, theta = (self._stacked_preview, self._theta_preview) if preview else (self._stacked, self._theta)
+            assert M is not None  # (the preview matrix is built above on first use)
             n = self._n
             k = n + y_t.size
             theta[:n] = z
@@ -293,7 +296,7 @@ def _assemble(
         z_matrix = b_z[1]
         z_rows = start[b_z[0]] + np.arange(z_matrix.shape[0])
     rate = data.rate_limited()
-    first_box = (rate, data.du_max[rate]) if rate.size and not first_move_free else None
+    first_box = (rate, cast(np.ndarray, data.du_max)[rate]) if rate.size and not first_move_free else None
     return ParametricQP(
         H=H,
         A_ineq=A_ineq,
@@ -375,8 +378,8 @@ def _terminal_matrices(A: np.ndarray, B: np.ndarray, N: int) -> tuple[np.ndarray
 
 def _difference_operator(N: int, m: int, first_move_free: bool) -> sp.csr_matrix:
     """``D U`` stacks ``u_0, u_1 - u_0, ..., u_{N-1} - u_{N-2}`` (first block dropped when ``u_{-1}`` is unknown)."""
-    D = sp.eye(N * m, format="lil") - sp.eye(N * m, k=-m, format="lil")
-    D = D.tocsr()
+    D_lil = sp.eye(N * m, format="lil") - sp.eye(N * m, k=-m, format="lil")
+    D = D_lil.tocsr()
     return D[m:] if first_move_free else D
 
 
@@ -530,6 +533,7 @@ def _rate_rows(data: MPCData, nv: int, offset: int) -> tuple[sp.csr_matrix, np.n
     data_ = np.concatenate([np.ones(rows.size), -np.ones(rows.size)])
     cols = np.concatenate([offset + k * m + j, offset + (k - 1) * m + j])
     M = sp.csr_matrix((data_, (np.concatenate([rows, rows]), cols)), shape=(rows.size, nv))
+    assert data.du_max is not None  # (some input is rate limited)
     du = np.tile(data.du_max[rate], N - 1)
     return M, -du, du
 
@@ -550,6 +554,7 @@ def _soft_output_rows(data: MPCData, nv: int, slack_start: int, stage_rows, stag
     bounded = np.union1d(lo_idx, hi_idx)
     if not bounded.size:
         return sp.csr_matrix((0, nv)), np.zeros(0), np.zeros(0), np.zeros(0, int)
+    assert data.y_lower is not None and data.y_upper is not None  # (some output is bounded)
     col = {int(j): i for i, j in enumerate(bounded)}
     rows, lo, hi, which = [], [], [], []
     for k in range(data.horizon):
@@ -572,7 +577,7 @@ def _soft_output_rows(data: MPCData, nv: int, slack_start: int, stage_rows, stag
 def _rate_preview(data: MPCData, first_move_free: bool) -> np.ndarray:
     """``L`` with ``(L Y_t)_k = K_u (y_t,k+1 - y_t,k)`` for moves ``k >= 1`` (zero for ``k = 0``), rows as ``D U``."""
     N, m, p = data.horizon, data.n_inputs, data.n_outputs
-    L = np.zeros((N, m, N, p))
+    L: np.ndarray = np.zeros((N, m, N, p))
     for k in range(1, N):
         L[k, :, k, :] = data.K_u
         L[k, :, k - 1, :] = -data.K_u

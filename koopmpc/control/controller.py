@@ -370,6 +370,7 @@ class KoopmanController:
             # play inverse: the valve follows the command only beyond +-play, so ask for v +- play
             # in the direction the effective duty must move (and hold the command inside the band)
             e = self._e
+            assert e is not None  # (reset sets it with _u, checked above)
             u = np.where(v > e + self.play_deadband, v + play, np.where(v < e - self.play_deadband, v - play, self._u))
             u = np.minimum(np.maximum(u, lo), hi)
             self._e = np.minimum(np.maximum(e, u - play), u + play)
@@ -379,6 +380,7 @@ class KoopmanController:
         t2 = time.perf_counter()
         self._u = u
         st = self.mpc.status
+        assert st is not None  # (set by the MPC step above)
         self.status = ControllerStatus(
             solver=st.solver, success=st.success, fallback=st.fallback, iterations=st.iterations,
             step_time_s=t2 - t0, estimator_time_s=t1 - t0, mpc_time_s=t2 - t1, estimate=z, disturbance=d,
@@ -445,7 +447,7 @@ class KoopmanController:
             config["model_file"] = str(model_path.resolve().relative_to(path.resolve().parent))
         except ValueError:
             config["model_file"] = str(model_path.resolve())
-        content = {f"array_{k}": np.asarray(v, dtype=float) for k, v in self._arrays.items()}
+        content: dict[str, Any] = {f"array_{k}": np.asarray(v, dtype=float) for k, v in self._arrays.items()}
         content["config"] = np.array(json.dumps(config))
         content["format"] = np.array(CONTROLLER_FORMAT)
         content["format_version"] = np.array(CONTROLLER_FORMAT_VERSION)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -192,7 +192,7 @@ class LQR:
         self.n_lift, self.n_inputs, self.n_outputs = A.shape[0], M.shape[1], C.shape[0]
         self.Q = weight_matrix(Q, self.n_outputs, "Q")
         self.R = weight_matrix(R, self.n_inputs, "R", definite=True)
-        method = "equilibrium" if target == "equilibrium" else "least_squares"
+        method: Literal["least_squares", "equilibrium"] = "equilibrium" if target == "equilibrium" else "least_squares"
         self._solver = SteadyStateSolver(model, input_map=input_map, tol=tol, method=method)
 
         start = time.perf_counter()
@@ -326,14 +326,14 @@ class LQR:
         if law is not None:
             if law not in ("steady_state", "paper"):
                 raise KoopmpcError(f"law must be 'steady_state' or 'paper', got {law!r}")
-            out.law = law
+            out.law = cast(Literal["steady_state", "paper"], law)  # (checked just above)
         if target is not None and target != self.target_kind:
             if "equilibrium" in (target, self.target_kind) or target not in ("steady_state", "natural"):
                 raise KoopmpcError(
                     f"with_options can switch target between 'steady_state' and 'natural', got {target!r}; "
                     "construct a new LQR for an 'equilibrium' target"
                 )
-            out.target_kind = target
+            out.target_kind = cast(Literal["steady_state", "natural"], target)  # (checked just above)
             out._last_target = None  # the cached target belongs to the other kind
         return out
 

@@ -23,14 +23,14 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
 from koopmpc._validation import as_array, model_matrices, positive_float, positive_int, weight_matrix
 from koopmpc.control.condensed import MPCData, ParametricQP, condensed_qp, cost_scale
 from koopmpc.control.input_map import InputMap
-from koopmpc.control.qp import QPInfo, QPSolver, make_solver
+from koopmpc.control.qp import CvxpySolver, QPInfo, QPSolver, make_solver
 from koopmpc.control.sparse import sparse_qp
 from koopmpc.control.steady_state import SteadyStateSolver
 from koopmpc.errors import KoopmpcError, NumericalWarning
@@ -351,6 +351,7 @@ class MPC:
             if fixed is None:
                 K_u[:, j] = ss.u_ref - base.u_ref
             if with_state:
+                assert K_z is not None  # (made above when with_state)
                 K_z[:, j] = ss.z_ref - base.z_ref
         u_ref0 = base.u_ref if fixed is None else fixed
         return u_ref0, K_u, (base.z_ref if with_state else None), K_z
@@ -479,8 +480,8 @@ class MPC:
         if not qp.static_bounds:
             lo, hi = qp.bounds(zz, d, u_prev)
         if self._z_parameter is not None and "z" in getattr(backend, "parameters", {}):
-            backend.parameters["z"].value = zz  # cvxpy: user constraints on the predicted outputs
-        warm = None
+            cast(CvxpySolver, backend).parameters["z"].value = zz  # cvxpy: user constraints on the predicted outputs
+        warm: tuple[np.ndarray | None, np.ndarray | None] | None = None
         if self.warm_start and self._x_prev is not None and self._x_prev.size == qp.n_variables:
             if not getattr(backend, "wants_warm_guess", True):
                 warm = (None, None)  # DAQP keeps its own working set: no guess to compute
@@ -570,6 +571,7 @@ class MPC:
     def _apply(self, U: np.ndarray, t0: float) -> np.ndarray:
         """Remember the plan and its first move as applied; returns that move."""
         status = self.status
+        assert status is not None  # (set by the solve that made U)
         # a reference-input fallback is no plan to shift: later failures fall back to it again
         self._plan = None if status.fallback == "reference_input" else U
         self._plan_age = self._plan_age + 1 if status.fallback == "shifted_plan" else 0
@@ -597,6 +599,7 @@ class MPC:
         u_ref = self._u_ref0 + y_t @ self._K_u.T  # (m,), or (N, m) with preview
         Y = self._predict(zz, U)
         cost = self._cost(zz, U, Y, y_t, u_ref)
+        assert self.status is not None  # (set by the solve above)
         self.status.step_time_s = time.perf_counter() - t0
         return MPCPlan(u=U, y=Y if d is None else Y + d, u_ref=u_ref, cost=cost, status=self.status)
 
@@ -649,8 +652,9 @@ class MPC:
         """The cvxpy objects of the main problem: ``problem``, ``x``, ``U (N, m)``, ``Y (N, p)``, ``z``."""
         if getattr(self.backend, "name", None) != "cvxpy":
             raise KoopmpcError("cvxpy_variables needs solver='cvxpy'")
-        U, Y = self._expressions(self.backend, self.qp)
-        return {"problem": self.backend.problem, "x": self.backend.x, "U": U, "Y": Y, "z": self.backend.parameters["z"]}
+        backend = cast(CvxpySolver, self.backend)  # (checked by name above)
+        U, Y = self._expressions(backend, self.qp)
+        return {"problem": backend.problem, "x": backend.x, "U": U, "Y": Y, "z": backend.parameters["z"]}
 
     def _expressions(self, backend: Any, qp: ParametricQP) -> tuple[Any, Any]:
         import cvxpy as cp

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Literal, Protocol, cast, runtime_checkable
 
 import numpy as np
 import scipy.sparse as sp
@@ -114,18 +114,21 @@ class QPSolver(Protocol):
 
 # ---------------------------------------------------------------------------- helpers
 def _dense(M: Any) -> np.ndarray:
-    return np.ascontiguousarray(M.toarray() if sp.issparse(M) else np.asarray(M, dtype=float))
+    # (scipy-stubs' issparse narrows to the abstract SparseABC, which declares no methods: cast back)
+    return np.ascontiguousarray(cast(Any, M).toarray() if sp.issparse(M) else np.asarray(M, dtype=float))
 
 
 def _sparse(M: Any) -> sp.csc_matrix:
-    return sp.csc_matrix(M) if not sp.issparse(M) else M.tocsc()
+    return sp.csc_matrix(M) if not sp.issparse(M) else cast(Any, M).tocsc()
 
 
-def _sparse_problem(H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray, fmt: str) -> tuple[Any, Any, Any, int, int]:
+def _sparse_problem(
+    H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray, fmt: Literal["csc", "csr"]
+) -> tuple[Any, Any, Any, int, int]:
     """``(H, triu(H), [I; A_ineq], nv, n_rows)`` as sparse matrices (the stacked rows in format ``fmt``)."""
     Hs = _sparse(H)
     nv, n_rows = _check_setup(Hs, A_ineq, l, u)
-    blocks = [sp.identity(nv, format="csc")] + ([_sparse(A_ineq)] if n_rows else [])
+    blocks: list[Any] = [sp.identity(nv, format="csc")] + ([_sparse(A_ineq)] if n_rows else [])
     return Hs, sp.triu(Hs, format="csc"), sp.vstack(blocks, format=fmt), nv, n_rows
 
 

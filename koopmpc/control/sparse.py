@@ -55,10 +55,11 @@ def sparse_qp(data: MPCData, *, first_move_free: bool = False) -> ParametricQP:
     if data.P is not None:
         blocks_zz[-1] = CQC + sp.csr_matrix(data.P)
     Hc = sp.block_diag([sp.kron(sp.eye(N), data.R) + D.T @ Sbar @ D, *blocks_zz, sp.csr_matrix((ns, ns))], format="csc")
-    H = (2 * s * Hc).tolil()
+    H_lil = (2 * s * Hc).tolil()
     if ns:
-        H[nu + nz :, nu + nz :] = sp.eye(ns) * 1e-6
-    H = H.tocsc()
+        # scipy-stubs types lil __setitem__ for scalar values only; scipy takes a sparse block
+        H_lil[nu + nz :, nu + nz :] = sp.eye(ns) * 1e-6  # type: ignore[assignment]
+    H = H_lil.tocsc()
     CQ = C.T @ data.Q  # (n, p)
     q_y = np.zeros((nv, p))
     q_y[:nu] = -np.tile(data.R, (N, 1)) @ data.K_u

@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import OrderedDict
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -382,6 +382,7 @@ class LiftedKalmanFilter:
             self._state()
             return self._kf.P.copy()
         P = self._P_prior_ss
+        assert P is not None  # (computed at construction in "steady_state" mode)
         s = self._last_pattern
         if s is None:  # no correction since the reset or the last sample was lost entirely
             return P.copy()
@@ -555,6 +556,7 @@ class LiftedKalmanFilter:
             The updated lifted state estimate :attr:`z`.
         """
         self._state()
+        complete: bool | None
         yy, complete = np.asarray(y), True
         if yy.dtype != np.float64 or yy.shape != (self._p,) or not math.isfinite(yy.sum()):
             yy, complete = as_array(y, "y", ndim=1, allow_nan=True), None  # the full checks, named errors
@@ -613,6 +615,7 @@ class LiftedKalmanFilter:
             else:
                 self._last_pattern = None
             x = self._x
+            assert x is not None  # (set above and by _correct)
         if not self._diverged and not math.isfinite(x.sum()) and not np.isfinite(x).all():
             self._diverged = True  # warn once per reset
             warnings.warn(
@@ -627,7 +630,8 @@ class LiftedKalmanFilter:
     def _state(self) -> np.ndarray:
         if not self._started:
             raise KoopmpcError("the filter has no state yet: call reset() or initialize_from_history()")
-        return self._kf.x[:, 0] if self._kf is not None else self._x
+        # (started: reset set _x in "steady_state" mode)
+        return self._kf.x[:, 0] if self._kf is not None else cast(np.ndarray, self._x)
 
     def _predict(self, u: np.ndarray) -> None:
         if self._kf is not None:

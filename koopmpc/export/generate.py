@@ -70,6 +70,7 @@ def _shift_after(mpc: Any) -> int:
     """The shifted-warm-start threshold: the Python backend's when it is ``kqp``, else the default."""
     backend = getattr(mpc, "backend", None)
     if getattr(backend, "name", None) == "kqp":
+        assert backend is not None  # (it has a name)
         return int(backend.shift_after) if backend.stage_vars > 0 else 1 << 30
     return SHIFT_AFTER
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import time
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -107,7 +107,8 @@ class KQPSolver:
         self._s: _KQP | None = None
 
     def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
-        H = np.asarray(H.toarray() if sp.issparse(H) else H, dtype=float)
+        # (scipy-stubs' issparse narrows to the abstract SparseABC, which declares no methods: cast back)
+        H = np.asarray(cast(Any, H).toarray() if sp.issparse(H) else H, dtype=float)
         nv = H.shape[0]
         self._J0 = np.asfortranarray(inverse_cholesky(0.5 * (H + H.T)))
         self._H = H
@@ -147,6 +148,7 @@ class KQPSolver:
 
     def solve(self, q, l=None, u=None, warm_start=None):
         t0 = time.perf_counter()
+        assert self._s is not None, "KQPSolver.solve called before setup"
         if l is not None or u is not None:
             self._set_bounds(self._l if l is None else np.asarray(l, float),
                              self._u if u is None else np.asarray(u, float))
