@@ -21,7 +21,7 @@ import time
 import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -211,9 +211,9 @@ def _step_study(ctx: _Context) -> None:
     table += [f"| monomials order {k} | {_fmt(m[k])} | {_fmt(mr[k])} |" for k in m]
     sweep_lines = ["| noise (mm) | " + " | ".join(f"{f} {s}" for f, s in _sweep_cases(rows)) + " |",
                    "|---" * (1 + len(_sweep_cases(rows))) + "|"]
-    for nz in sweep:
-        sweep_lines.append(f"| {nz} | " + " | ".join(
-            f"{_fmt(sweep[nz][f'{f}_{s}']['rms'])} / {_fmt(sweep[nz][f'{f}_{s}']['aggregate'])}"
+    for noise_label in sweep:
+        sweep_lines.append(f"| {noise_label} | " + " | ".join(
+            f"{_fmt(sweep[noise_label][f'{f}_{s}']['rms'])} / {_fmt(sweep[noise_label][f'{f}_{s}']['aggregate'])}"
             for f, s in _sweep_cases(rows)) + " |")
     clean = ctx.summary["clean_arm_noise_free"]
     sweep_lines.append("| 0.0, arm without imperfections | " + " | ".join(
@@ -400,7 +400,7 @@ def run_reproduction(
     dict
         The summary written to ``summary.json``.
     """
-    from koopmpc.parallel import get_executor
+    from koopmpc.parallel import ExecutorKind, get_executor
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -411,7 +411,7 @@ def run_reproduction(
     # one BLAS thread in this process as in the workers: results are then bit-identical
     # whichever executor runs the sweeps, and two processes do not oversubscribe two cores
     with threadpool_limits(limits=1, user_api="blas"), get_executor(
-        executor, max_workers=config.workers, scheduler=scheduler
+        cast(ExecutorKind, executor), max_workers=config.workers, scheduler=scheduler
     ) as ex:
         ctx = _Context(config, out, ex)
         ctx.summary["bounds_violations"] = 0

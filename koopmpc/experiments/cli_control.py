@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,6 +20,10 @@ from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
 from koopmpc.files import write_json_atomic
 from koopmpc.model import KoopmanModel
+
+if TYPE_CHECKING:
+    from koopmpc.experiments.closed_loop import ClosedLoopRun
+    from koopmpc.experiments.lqr_poses import PoseRun
 
 
 def target_pose(u: Any, *, seed: int = 0, settle_s: float = 10.0) -> np.ndarray:
@@ -46,6 +50,7 @@ def run_control_command(args: argparse.Namespace) -> int:
         model = reduce(model, args.modes, Dataset.load(args.data))
     y_ref = target_pose(args.target_u, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
+    run: PoseRun | ClosedLoopRun
     if args.controller == "lqr":
         from koopmpc.experiments.poses import ArmFactory, run_lqr_pose
 

@@ -23,7 +23,7 @@ import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -213,7 +213,7 @@ class ArmSpec:
         """The :class:`~koopmpc.plants.ArmParameters` of this arm."""
         from koopmpc.plants.parameters import ArmParameters
 
-        changes = {k: v for k, v in (("tip_mass_kg", self.tip_mass_kg),
+        changes: dict[str, Any] = {k: v for k, v in (("tip_mass_kg", self.tip_mass_kg),
                                      ("muscle_gain_factor", self.muscle_gain_factor)) if v is not None}
         changes.update(dict(self.overrides))
         return ArmParameters(**changes)
@@ -380,6 +380,7 @@ def _from_loop(res: LoopResult, name: str, pose: str, arm: str, model: str, n_li
     err = res.marker_error_mm()
     start, ss, rms = _metrics(err, res.dt)
     times = res.step_time_s * 1e3
+    assert res.y_ref is not None  # (run_controller records the reference)
     return ClosedLoopRun(
         name=name, pose=pose, arm=arm, model=model, n_lift=n_lift, t=res.t, y=res.y,
         y_true=res.y_true if res.y_true is not None else res.y, u=res.u, y_ref=res.y_ref, error_mm=err,
@@ -604,6 +605,7 @@ def run_tracking_open_loop(
     h = model.observables.history_length
     if U is None:
         lqr = make_lqr(model, **({} if R is None else {"R": R}))
+        assert lqr.input_map is not None  # (make_lqr always sets one)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NumericalWarning)
             z0 = model.lift(_rest_history(arm, h, lqr.input_map, rest_output))
@@ -615,11 +617,12 @@ def run_tracking_open_loop(
 
 
 
-def side_load(rest_y: np.ndarray, target_y: np.ndarray, magnitude_N: float = 0.1) -> tuple[float, ...]:
+def side_load(rest_y: np.ndarray, target_y: np.ndarray, magnitude_N: float = 0.1) -> tuple[float, float, float]:
     """A horizontal force (N) on the tip at right angles to its displacement from rest to the target."""
     d = (np.asarray(target_y, dtype=float) - np.asarray(rest_y, dtype=float))[-3:]
     side = np.array([-d[1], d[0], 0.0])
     norm = float(np.linalg.norm(side))
     side = np.array([1.0, 0.0, 0.0]) if norm < 1e-9 else side / norm
-    return tuple(float(v) for v in positive_float(magnitude_N, "magnitude_N") * side)
+    force = tuple(float(v) for v in positive_float(magnitude_N, "magnitude_N") * side)
+    return cast(tuple[float, float, float], force)  # (side has 3 entries)
 

@@ -160,7 +160,8 @@ def _figures(ctx: Any, out: Path, poses: Mapping[str, Any], keys: Sequence[str],
               "open loop, mismatched": {"color": "tab:red", "ls": "--"},
               "closed loop, nominal": {"color": "tab:blue"}, "closed loop, mismatched": {"color": "tab:red"}}
     for p in poses:
-        curves, sty = {}, {}
+        curves: dict[str, Any] = {}
+        sty: dict[str, dict[str, Any]] = {}
         for name, label in (("open_loop_lqr", "open loop"), ("closed_loop_mpc", "closed loop")):
             for arm in ("nominal", "mismatched"):
                 r = next((x for x in runs if (x.name, x.arm, x.pose, x.model) == (name, arm, p, "full")), None)

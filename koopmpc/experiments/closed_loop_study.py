@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -244,8 +244,10 @@ def _run_floor_task(task: _FloorTask) -> dict[str, Any]:
 
 def _run_any(task: Any) -> Any:
     """Dispatch for the executor (one top-level function for every kind of task)."""
-    for kind, fn in ((_PoseTask, _run_pose_task), (_TrackingTask, _run_tracking_task), (_PushTask, _run_push_task),
-                     (_FloorTask, _run_floor_task)):
+    dispatch: tuple[tuple[type, Callable[[Any], Any]], ...] = (
+        (_PoseTask, _run_pose_task), (_TrackingTask, _run_tracking_task), (_PushTask, _run_push_task),
+        (_FloorTask, _run_floor_task))
+    for kind, fn in dispatch:
         if isinstance(task, kind):
             return fn(task)
     raise KoopmpcError(f"unknown task {type(task).__name__}")
