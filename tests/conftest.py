@@ -23,6 +23,23 @@ def simulate_lti(A, B, u, x0=None):
     return x
 
 
+def observed_lti_episodes(rng, n, p, m, lengths, noise, dt, radius):
+    """Episodes of a random stable LTI system of order ``n`` seen through ``p`` outputs.
+
+    Returns ``(Dataset, (A, B, C))``: white-noise inputs, a random initial state per episode,
+    and Gaussian output noise of std ``noise``.
+    """
+    from koopmpc import Dataset
+
+    A, B, C = stable_matrix(rng, n, radius), rng.normal(size=(n, m)), rng.normal(size=(p, n))
+    eps = []
+    for T in lengths:
+        u = rng.normal(size=(T, m))
+        y = simulate_lti(A, B, u, rng.normal(size=n)) @ C.T
+        eps.append(Dataset(y + noise * rng.normal(size=y.shape), u, dt))
+    return Dataset.concat(eps), (A, B, C)
+
+
 @pytest.fixture
 def lti_system():
     rng = np.random.default_rng(42)

@@ -2,7 +2,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import simulate_lti, stable_matrix
+from conftest import observed_lti_episodes
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -11,14 +11,7 @@ from koopmpc.prediction import PredictionErrors, check_horizons, prediction_erro
 
 
 def _lti_data(seed=0, n=5, p=2, m=2, lengths=(400, 300), noise=0.02):
-    rng = np.random.default_rng(seed)
-    A, B, C = stable_matrix(rng, n, 0.95), rng.normal(size=(n, m)), rng.normal(size=(p, n))
-    eps = []
-    for T in lengths:
-        u = rng.normal(size=(T, m))
-        y = simulate_lti(A, B, u, rng.normal(size=n)) @ C.T
-        eps.append(Dataset(y + noise * rng.normal(size=y.shape), u, 0.1))
-    return Dataset.concat(eps), (A, B, C)
+    return observed_lti_episodes(np.random.default_rng(seed), n, p, m, lengths, noise, 0.1, 0.95)
 
 
 def _explicit(model, data, horizons, stride, rng):

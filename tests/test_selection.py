@@ -4,7 +4,7 @@ import warnings
 
 import numpy as np
 import pytest
-from conftest import simulate_lti, stable_matrix
+from conftest import observed_lti_episodes
 
 from koopmpc import Chain, Dataset, Delays, KoopmanModel, KoopmpcError, Monomials, NumericalWarning
 from koopmpc.prediction import prediction_errors, range_of_outputs
@@ -24,14 +24,7 @@ DELAY_SEARCH = [Delays(d, input_delays=du) for d in range(5) for du in sorted({0
 
 def _system(n, p=2, m=2, seed=0, lengths=(900, 700), noise=0.0):
     """Outputs of a random stable LTI system of order n (only p < n of its states' combinations measured)."""
-    rng = np.random.default_rng(seed)
-    A, B, C = stable_matrix(rng, n, 0.9), rng.normal(size=(n, m)), rng.normal(size=(p, n))
-    eps = []
-    for T in lengths:
-        u = rng.normal(size=(T, m))
-        y = simulate_lti(A, B, u, rng.normal(size=n)) @ C.T
-        eps.append(Dataset(y + noise * rng.normal(size=y.shape), u, 0.05))
-    return Dataset.concat(eps)
+    return observed_lti_episodes(np.random.default_rng(seed), n, p, m, lengths, noise, 0.05, 0.9)[0]
 
 
 @pytest.mark.parametrize("n, exact_delays", [(4, 1), (6, 2), (8, 3)])
