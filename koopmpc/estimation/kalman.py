@@ -578,13 +578,7 @@ class LiftedKalmanFilter:
             self._last_pattern = None
         z = self.z
         if not self._diverged and not np.isfinite(self._state()).all():
-            self._diverged = True  # warn once per reset
-            warnings.warn(
-                "the filter state is no longer finite: the estimate diverged (an unstable mode of A "
-                "that the available measurements do not observe, or inconsistent data); reset the filter",
-                NumericalWarning,
-                stacklevel=2,
-            )
+            self._warn_diverged(stacklevel=3)
         return z
 
     def _update_unchecked(self, y: np.ndarray, u: np.ndarray, complete: bool | None = None) -> np.ndarray:
@@ -617,14 +611,18 @@ class LiftedKalmanFilter:
             x = self._x
             assert x is not None  # (set above and by _correct)
         if not self._diverged and not math.isfinite(x.sum()) and not np.isfinite(x).all():
-            self._diverged = True  # warn once per reset
-            warnings.warn(
-                "the filter state is no longer finite: the estimate diverged (an unstable mode of A "
-                "that the available measurements do not observe, or inconsistent data); reset the filter",
-                NumericalWarning,
-                stacklevel=3,
-            )
+            self._warn_diverged(stacklevel=4)
         return x
+
+    def _warn_diverged(self, stacklevel: int) -> None:
+        """Warn, once per reset, that the state is no longer finite (``stacklevel``: the caller's caller)."""
+        self._diverged = True
+        warnings.warn(
+            "the filter state is no longer finite: the estimate diverged (an unstable mode of A "
+            "that the available measurements do not observe, or inconsistent data); reset the filter",
+            NumericalWarning,
+            stacklevel=stacklevel,
+        )
 
     # ------------------------------------------------------------------ internals
     def _state(self) -> np.ndarray:
