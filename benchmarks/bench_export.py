@@ -1,70 +1,186 @@
-"""The exported C controller's step (filter + MPC) beside the Python controller's, at the arm's sizes.
+"""The exported C controller's step (filter + MPC) beside the Python controller's, on the arm's own models.
 
-Cases: the paper's 10-delay model size (n = 495 lifted states, p = 45 outputs, m = 3 valve
-commands) and a reduced size (n = 35), both at horizon N = 30 with
-:class:`koopmpc.control.KoopmanController`'s default weights (Q per mm^2, R and S per duty^2:
-see its docstring), offset-free steady-state filter, valves in [0.3, 0.85]. The models are the synthetic
-arm-shaped ones of ``bench_mpc.py``, used as their own plant with process noise, 0.1 mm marker
-noise and 10% lost markers. Two target schedules, switched every 50 steps:
+Primary cases, the arm's models (``docs/embedded.md``): the paper's 10-delay Hankel DMD model
+(n = 495 lifted states, p = 45 outputs, m = 3 valve commands) fitted on the reproduction's
+training half of the simulated 30 minutes (``paper_dataset(1800, seed=0)``, 0.1 mm marker noise
+added, as in ``koopmpc.reproduce``), and its 35-state balanced truncation
+(``reduce(model, 35, train, method="balanced")``, the reproduction's best reduction). Each
+controller is :class:`koopmpc.control.KoopmanController` with the library's defaults and the
+noise model estimated on the verification half (``KoopmanController(model, verify, ...)``),
+horizon N = 30, valves in [0.3, 0.85]; the plant is the model itself, driven by process noise
+drawn from that noise model's covariance, with 0.1 mm marker noise and 10% lost markers. The
+data set is read from ``$KOOPMPC_DATA_CACHE`` (default ``cache/``) and simulated once if missing.
+
+Stress cases (``stress n=...``): the synthetic models of ``bench_mpc.py``. Their reduced-size
+model is a random normal ``A`` scaled to spectral radius 0.98: its eigenvalues fill the disc,
+some near -0.98 with large gain (a mode that flips sign every sample), so its MPC plan alternates
+between the bounds and ~20 constraints enter or leave the active set between solves. No model
+of the arm looks like that (the arm's are slow, eigenvalues near +1): it is a worst case for the
+active-set solver, not the arm's reduced size.
+
+Two target schedules, switched every 50 steps:
 
 * ``near``: poses of nearby commands around mid-range, where the bounds rarely bind;
 * ``far``: poses of commands far apart (each input from one end of its range to the other), so
   that several bounds bind along the horizon after each switch.
 
+The arm models' poses are where the model settles from the arm's rest history with the command
+held for 30 s (their ``(I - A)^-1 B u`` is ill-conditioned: an eigenvalue within 1e-6 of 1); the
+stress models' are their steady states.
+
 One closed loop is run with the default Python controller (DAQP); its measurements and targets
 are replayed to the Python controller with the ``kqp`` backend and to the C library (each
-``kmpc_step`` timed in C, ``CLOCK_MONOTONIC``), double and float builds. ``max_du_*`` are the
+``kmpc_step`` timed in C, ``CLOCK_MONOTONIC``): double with the shipped Makefile's flags
+(``-O3``, portable), double with ``-march=native`` and float (portable). ``max_du_*`` are the
 largest command differences from the default Python controller; ``memory_bytes`` the C
-library's constant data plus its workspace struct (all of its memory).
+library's constant data plus its workspace struct (all of its memory); ``ratio`` a method's
+median over the default Python controller's in the same run.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_export.py [--quick]`` (or ``python -m benchmarks --only export``).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from benchmarks.bench_mpc import delay_model, reduced_model
 from koopmpc.control import InputMap, KoopmanController
+from koopmpc.control.controller import DEFAULT_MARKER_NOISE_MM
 from koopmpc.errors import NumericalWarning
 from koopmpc.model import KoopmanModel
 from koopmpc.observables import Delays, Projected
 
 SWITCH_EVERY = 50
+HORIZON = 30
+HOLD_S = 30.0
 PY_DEFAULT = "Python KoopmanController (daqp)"
+#: commands whose poses are the targets
 TARGETS = {
     "near": ((0.55, 0.5, 0.6), (0.6, 0.55, 0.5), (0.5, 0.6, 0.55)),
     "far": ((0.85, 0.3, 0.6), (0.3, 0.85, 0.85), (0.7, 0.45, 0.35), (0.3, 0.3, 0.85)),
 }
+U_START = (0.5, 0.5, 0.5)
+#: the C builds measured: label -> (float build, compiler flags or None for load_c's default)
+C_BUILDS = {
+    "C library (double)": (False, None),
+    "C library (double, -march=native)": (False, "native"),
+    "C library (float)": (True, None),
+}
 
 
-def koopman_models() -> dict[str, KoopmanModel]:
+@dataclass
+class Case:
+    """One model, its controller's construction, its start, its poses and its plant noise."""
+
+    name: str
+    model: KoopmanModel
+    controller: Callable[..., KoopmanController]
+    z0: np.ndarray  # start state (settled at U_START)
+    y_history: np.ndarray  # (h, p) the outputs leading to z0
+    poses: dict[str, list[np.ndarray]]  # schedule -> target outputs
+    noise: Callable[[np.random.Generator], np.ndarray]  # process noise of one step, (n,)
+
+
+def _factor(cov: np.ndarray) -> np.ndarray:
+    """``L`` with ``L L' = cov`` (negative eigenvalues of a rounded PSD matrix dropped)."""
+    w, V = np.linalg.eigh(0.5 * (cov + cov.T))
+    return V * np.sqrt(np.clip(w, 0.0, None))
+
+
+def _held(model: KoopmanModel, z: np.ndarray, u: Any, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """State after holding ``u`` for ``steps`` samples from ``z``, and the last outputs (history)."""
+    Z = model.simulate_states(z, np.tile(np.asarray(u, float), (steps, 1)))
+    h = max(1, model.observables.history_length)
+    return Z[-1], Z[-h:] @ model.C.T
+
+
+def arm_cases() -> list[Case]:
+    """The arm's 10-delay model and its 35-state balanced truncation (see the module docstring)."""
+    from koopmpc.datasets import paper_dataset
+    from koopmpc.estimation import noise_model
+    from koopmpc.experiments.observables_study import add_marker_noise
+    from koopmpc.fit import fit_hdmd
+    from koopmpc.spectral import reduce
+
+    cache = os.environ.get("KOOPMPC_DATA_CACHE", "cache")
+    data = paper_dataset(1800.0, marker_noise_mm=0.0, seed=0, cache_dir=cache, progress=True)
+    tr, ve = data.split(0.5, per_episode=True)
+    train, verify = add_marker_noise(tr, 0.1, seed=1), add_marker_noise(ve, 0.1, seed=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        full = fit_hdmd(train, Delays(10))
+        models = {"arm n=495": full, "arm n=35": reduce(full, 35, train, method="balanced")}
+    rest = train.episodes[0].y[: full.observables.history_length]
+    hold = round(HOLD_S / full.dt)
+    cases = []
+    for name, model in models.items():
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            noise = noise_model(model, verify)
+        z_rest = model.lift(rest)
+        poses = {s: [model.C @ _held(model, z_rest, u, hold)[0] for u in us] for s, us in TARGETS.items()}
+        z0, y_hist = _held(model, z_rest, U_START, hold)
+        L = _factor(noise.process_noise)
+
+        def controller(model=model, noise=noise, **options) -> KoopmanController:
+            # the controller's defaults for this noise model (as KoopmanController(model, verify))
+            return KoopmanController(model, process_noise=noise.process_noise, measurement_noise=np.maximum(
+                DEFAULT_MARKER_NOISE_MM**2 + noise.reconstruction_variance, 1e-8), **options)
+
+        cases.append(Case(name, model, controller, z0, y_hist, poses,
+                          lambda rng, L=L: L @ rng.normal(size=L.shape[1])))
+    return cases
+
+
+def stress_cases() -> list[Case]:
     """The synthetic models of ``bench_mpc.py`` with their lifts (delay window; projection of ``y``)."""
-    big = delay_model()
-    small = reduced_model()
-    return {
-        "n=495 N=30": KoopmanModel(big.A, big.B, big.C, dt=big.dt, observables=Delays(10)),
-        "n=35 N=30": KoopmanModel(small.A, small.B, small.C, dt=small.dt,
-                                  observables=Projected(Delays(0), np.linalg.pinv(small.C))),
+    big, small = delay_model(), reduced_model()
+    models = {
+        "stress n=495": KoopmanModel(big.A, big.B, big.C, dt=big.dt, observables=Delays(10)),
+        "stress n=35": KoopmanModel(small.A, small.B, small.C, dt=small.dt,
+                                    observables=Projected(Delays(0), np.linalg.pinv(small.C))),
     }  # fmt: skip
+    cases = []
+    for name, model in models.items():
+        A, B, C = model.A, model.B, model.C
+        n, p = A.shape[0], C.shape[0]
+        ss = [np.linalg.solve(np.eye(n) - A, B @ np.array(u)) for u in (U_START,)]
+        poses = {s: [C @ np.linalg.solve(np.eye(n) - A, B @ np.array(u)) for u in us] for s, us in TARGETS.items()}
+        k = min(n, p)
+
+        def noise(rng, n=n, k=k) -> np.ndarray:
+            w = np.zeros(n)
+            w[:k] = 0.3 * rng.normal(size=k)
+            return w
+
+        def controller(model=model, **options) -> KoopmanController:
+            return KoopmanController(model, process_noise=0.09, **options)
+
+        cases.append(Case(name, model, controller, ss[0], np.tile(C @ ss[0], (3, 1)), poses, noise))
+    return cases
 
 
-def closed_loop(model: KoopmanModel, ctrl: KoopmanController, schedule: str, steps: int, seed: int = 0) -> dict:
+def closed_loop(case: Case, ctrl: KoopmanController, schedule: str, steps: int, seed: int = 0) -> dict:
     """The model as its own plant under ``ctrl``; returns measurements, targets, commands and Python times."""
     rng = np.random.default_rng(seed)
+    model = case.model
     A, B, C = model.A, model.B, model.C
-    n, p = A.shape[0], C.shape[0]
-    refs = [C @ np.linalg.solve(np.eye(n) - A, B @ np.array(u)) for u in TARGETS[schedule]]
-    u0 = np.full(3, 0.5)
-    z = np.linalg.solve(np.eye(n) - A, B @ u0)
-    y0 = C @ z
-    ctrl.reset(np.tile(y0, (3, 1)), np.tile(u0, (3, 1)))
+    p = C.shape[0]
+    refs = case.poses[schedule]
+    u0 = np.asarray(U_START, float)
+    z = case.z0.copy()
+    start = (case.y_history, np.tile(u0, (len(case.y_history), 1)))
+    ctrl.reset(*start)
     Y, R, U, times, bound, qps, iters = [], [], [], [], [], [], []
     backend = ctrl.mpc.backend
     solve = backend.solve
@@ -76,7 +192,6 @@ def closed_loop(model: KoopmanModel, ctrl: KoopmanController, schedule: str, ste
 
     backend.solve = recording_solve
     lower, upper = ctrl.input_map.lower, ctrl.input_map.upper
-    k_noise = min(n, p)
     for t in range(steps):
         y = C @ z + 0.1 * rng.normal(size=p)
         y[rng.random(p) < 0.1] = np.nan
@@ -90,13 +205,10 @@ def closed_loop(model: KoopmanModel, ctrl: KoopmanController, schedule: str, ste
         Y.append(y)
         R.append(ref)
         U.append(u)
-        w = np.zeros(n)
-        w[:k_noise] = 0.3 * rng.normal(size=k_noise)
-        z = A @ z + B @ u + w
+        z = A @ z + B @ u + case.noise(rng)
     del backend.solve
     return {"y": np.array(Y), "y_ref": np.array(R), "u": np.array(U), "time_s": np.array(times),
-            "bound": np.array(bound), "start": (np.tile(y0, (3, 1)), np.tile(u0, (3, 1))), "qps": qps,
-            "iterations": np.array(iters)}  # fmt: skip
+            "bound": np.array(bound), "start": start, "qps": qps, "iterations": np.array(iters)}  # fmt: skip
 
 
 def qp_alone(mpc, qps: list, solver) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -125,9 +237,15 @@ def _replay_python(ctrl: KoopmanController, run: dict) -> tuple[np.ndarray, np.n
     return np.array(U), np.array(times), iters
 
 
+def _stats(t: np.ndarray) -> dict:
+    return {"median_us": 1e6 * float(np.median(t[1:])), "p95_us": 1e6 * float(np.percentile(t[1:], 95))}
+
+
 def run(quick: bool = False) -> list[dict]:
-    """Measure both sizes and both schedules; ``quick``: fewer steps."""
-    from koopmpc.export import export_c, load_c
+    """Measure the arm's and the stress models at both schedules; ``quick``: fewer steps."""
+    from koopmpc.control.kqp import KQPSolver
+    from koopmpc.control.qp import DAQPSolver
+    from koopmpc.export import NATIVE_CFLAGS, export_c, load_c
 
     steps = 100 if quick else 300
     rows: list[dict] = []
@@ -135,52 +253,42 @@ def run(quick: bool = False) -> list[dict]:
     im = InputMap.valves()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumericalWarning)
-        for case, model in koopman_models().items():
-            options = {"input_map": im, "horizon": 30, "process_noise": 0.09}
-            py = KoopmanController(model, **options)
-            py_kqp = KoopmanController(model, solver="kqp", solver_options={"stage_vars": 3}, **options)
-            out = export_c(py, tmp / case.replace(" ", "_").replace("=", ""))
-            lib = {"double": load_c(out), "float": load_c(out, float_build=True)}
+        for case in [*arm_cases(), *stress_cases()]:
+            model = case.model
+            options = {"input_map": im, "horizon": HORIZON}
+            py = case.controller(**options)
+            py_kqp = case.controller(solver="kqp", solver_options={"stage_vars": 3}, **options)
+            out = export_c(py, tmp / case.name.replace(" ", "_").replace("=", ""))
+            libs = {label: load_c(out, float_build=fb, cflags=NATIVE_CFLAGS if fl == "native" else None)
+                    for label, (fb, fl) in C_BUILDS.items()}  # fmt: skip
             for schedule in TARGETS:
-                loop = closed_loop(model, py, schedule, steps)
+                loop = closed_loop(case, py, schedule, steps)
                 U_kqp, t_kqp, it_kqp = _replay_python(py_kqp, loop)
-                base = {"benchmark": "export", "case": f"{case} {schedule}", "n": model.n_lift, "N": 30,
-                        "steps": steps, "bound_entries_mean": float(loop["bound"].mean()),
+                base = {"benchmark": "export", "case": f"{case.name} {schedule}", "model": case.name,
+                        "schedule": schedule, "n": model.n_lift, "N": HORIZON, "steps": steps,
+                        "bound_entries_mean": float(loop["bound"].mean()),
                         "steps_with_bounds": float(np.mean(loop["bound"] > 0))}  # fmt: skip
-                rows.append({**base, "method": PY_DEFAULT,
-                             "median_us": 1e6 * float(np.median(loop["time_s"][1:])),
-                             "p95_us": 1e6 * float(np.percentile(loop["time_s"][1:], 95)),
-                             "iterations": float(np.mean(loop["iterations"])), "max_du": 0.0})  # fmt: skip
-                from koopmpc.control.qp import DAQPSolver
-                from koopmpc.export.qp_backend import KQPSolver
-
+                rows.append({**base, "method": PY_DEFAULT, **_stats(loop["time_s"]),
+                             "iterations": float(np.mean(loop["iterations"])), "max_du": 0.0})
                 t_d, it_d, x_d = qp_alone(py.mpc, loop["qps"], DAQPSolver())
                 for label, solver in (("QP alone: DAQP (Python interface)", None),
                                       ("QP alone: kqp (ctypes)", KQPSolver(stage_vars=3))):
                     t, it, x = (t_d, it_d, x_d) if solver is None else qp_alone(py.mpc, loop["qps"], solver)
-                    rows.append({**base, "method": label, "median_us": 1e6 * float(np.median(t[1:])),
-                                 "p95_us": 1e6 * float(np.percentile(t[1:], 95)), "iterations": float(np.mean(it)),
-                                 "max_du": float(np.abs(x - x_d).max())})  # fmt: skip
-                rows.append({**base, "method": "Python KoopmanController (kqp)",
-                             "median_us": 1e6 * float(np.median(t_kqp[1:])),
-                             "p95_us": 1e6 * float(np.percentile(t_kqp[1:], 95)),
-                             "iterations": float(np.mean(it_kqp)),
-                             "max_du": float(np.abs(U_kqp - loop["u"]).max())})  # fmt: skip
-                for precision, c in lib.items():
+                    rows.append({**base, "method": label, **_stats(t), "iterations": float(np.mean(it)),
+                                 "max_du": float(np.abs(x - x_d).max())})
+                rows.append({**base, "method": "Python KoopmanController (kqp)", **_stats(t_kqp),
+                             "iterations": float(np.mean(it_kqp)), "max_du": float(np.abs(U_kqp - loop["u"]).max())})
+                for label, c in libs.items():
                     c.reset(*loop["start"])
                     U_c, t_c, codes = c.replay(loop["y"], loop["y_ref"])
-                    rows.append({**base, "method": f"C library ({precision})",
-                                 "median_us": 1e6 * float(np.median(t_c[1:])),
-                                 "p95_us": 1e6 * float(np.percentile(t_c[1:], 95)),
-                                 "max_us": 1e6 * float(t_c[1:].max()),
-                                 "fallbacks": int(np.sum(codes != 0)),
-                                 "max_du": float(np.abs(U_c - loop["u"]).max()),
+                    rows.append({**base, "method": label, **_stats(t_c), "max_us": 1e6 * float(t_c[1:].max()),
+                                 "fallbacks": int(np.sum(codes != 0)), "max_du": float(np.abs(U_c - loop["u"]).max()),
                                  "memory_bytes": c.static_memory_bytes, "data_bytes": c.data_bytes,
                                  "workspace_bytes": c.workspace_bytes})  # fmt: skip
     for r in rows:
         ref = next(x for x in rows if x["case"] == r["case"] and x["method"] == PY_DEFAULT)
         r["ratio"] = r["median_us"] / ref["median_us"]
-        if r["method"] == "C library (double)":
+        if r["method"].startswith("C library (double"):
             r["target_us"] = 20.0 if r["n"] == 495 else 5.0
             r["meets_target"] = bool(r["median_us"] <= r["target_us"])
     return rows

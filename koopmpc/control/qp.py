@@ -541,14 +541,14 @@ class CvxpySolver:
 
 # ---------------------------------------------------------------------------- factory
 class KQPBackend:
-    """``"kqp"``: the dual active-set solver of the exported C controller (:mod:`koopmpc.export.qp_backend`).
+    """``"kqp"``: the dual active-set solver of the exported C controller (:mod:`koopmpc.control.kqp`).
 
     Exact like DAQP and warm-started from its own active set; compiled with the system C compiler
     on first use. Measured against DAQP in ``benchmarks/bench_export.py``.
     """
 
     def __new__(cls, **options: Any) -> Any:
-        from koopmpc.export.qp_backend import KQPSolver  # loaded on use only: needs a C compiler
+        from koopmpc.control.kqp import KQPSolver  # loaded on use only (it imports this module): needs a C compiler
 
         return KQPSolver(**options)
 

@@ -14,10 +14,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-from koopmpc.export._build import CompilerNotFoundError, find_compiler
+from koopmpc.export._build import DEFAULT_CFLAGS, NATIVE_CFLAGS, CompilerNotFoundError, find_compiler
 from koopmpc.files import write_text_atomic
 
-__all__ = ["CompilerNotFoundError", "export_c", "find_compiler", "load_c"]
+__all__ = ["DEFAULT_CFLAGS", "NATIVE_CFLAGS", "CompilerNotFoundError", "export_c", "find_compiler", "load_c"]
 
 
 def export_c(controller: Any, out_dir: str | Path, *, preview: bool = False) -> Path:
@@ -62,7 +62,7 @@ def export_c(controller: Any, out_dir: str | Path, *, preview: bool = False) -> 
     return out
 
 
-def load_c(out_dir: str | Path, *, float_build: bool = False) -> Any:
+def load_c(out_dir: str | Path, *, float_build: bool = False, cflags: tuple[str, ...] | None = None) -> Any:
     """Build the library in ``out_dir`` with the system C compiler and bind it (ctypes).
 
     Parameters
@@ -71,6 +71,9 @@ def load_c(out_dir: str | Path, *, float_build: bool = False) -> Any:
         Written by :func:`export_c`.
     float_build : bool
         Single precision (``-DKOOPMPC_FLOAT``).
+    cflags : tuple of str, optional
+        Compiler flags; default :data:`DEFAULT_CFLAGS` (portable, the Makefile's ``-O3``).
+        :data:`NATIVE_CFLAGS` adds ``-march=native`` (measured in ``docs/benchmarks.md``).
 
     Returns
     -------
@@ -87,4 +90,4 @@ def load_c(out_dir: str | Path, *, float_build: bool = False) -> Any:
     from koopmpc.export.binding import CController
 
     find_compiler()
-    return CController(out_dir, float_build=float_build)
+    return CController(out_dir, float_build=float_build, cflags=DEFAULT_CFLAGS if cflags is None else tuple(cflags))

@@ -1,81 +1,21 @@
-"""Find the system C compiler and build shared libraries from the package's C sources."""
+"""The exported library's templates, and the C compiler helpers (:mod:`koopmpc.control._ccompile`)."""
 
 from __future__ import annotations
 
-import hashlib
-import os
-import shutil
-import subprocess
-import sys
-import tempfile
 from pathlib import Path
 
-from koopmpc.errors import KoopmpcError
+from koopmpc.control._ccompile import (
+    CSRC,
+    DEFAULT_CFLAGS,
+    NATIVE_CFLAGS,
+    CompilerNotFoundError,
+    build_shared,
+    cached_solver_library,
+    find_compiler,
+)
 
-__all__ = ["TEMPLATES", "CompilerNotFoundError", "build_shared", "find_compiler"]
+__all__ = ["CSRC", "DEFAULT_CFLAGS", "NATIVE_CFLAGS", "TEMPLATES", "CompilerNotFoundError", "build_shared",
+           "cached_solver_library", "find_compiler"]
 
+#: The library's own sources (``kmpc.*``, build files, example); the QP solver's are in :data:`CSRC`.
 TEMPLATES = Path(__file__).resolve().parent / "templates"
-
-#: Flags of the shared library that :func:`koopmpc.export.load_c` builds (``-march=native``: the
-#: library runs on the machine that built it).
-DEFAULT_CFLAGS = ("-std=c99", "-O3", "-march=native", "-ffp-contract=fast", "-fPIC", "-Wall", "-Wextra")
-
-
-class CompilerNotFoundError(KoopmpcError):
-    """No C compiler was found (set ``CC`` or install gcc/clang)."""
-
-
-def find_compiler() -> str:
-    """The C compiler: ``$CC`` if set, else the first of ``cc``, ``gcc``, ``clang`` on the PATH.
-
-    Raises
-    ------
-    CompilerNotFoundError
-        When none is found.
-    """
-    env = os.environ.get("CC")
-    candidates = [env] if env else ["cc", "gcc", "clang"]
-    for name in candidates:
-        path = shutil.which(name) if name else None
-        if path:
-            return path
-    raise CompilerNotFoundError(
-        f"no C compiler found (tried {', '.join(c for c in candidates if c)} on the PATH); "
-        "install gcc or clang, or set the CC environment variable"
-    )
-
-
-def build_shared(sources: list[Path], out: Path, *, defines: tuple[str, ...] = (),
-                 cflags: tuple[str, ...] = DEFAULT_CFLAGS) -> Path:
-    """Compile ``sources`` into the shared library ``out``; returns ``out``.
-
-    Raises
-    ------
-    CompilerNotFoundError
-        Without a compiler.
-    KoopmpcError
-        When the compiler fails (its output is in the message).
-    """
-    cc = find_compiler()
-    suffix = ".dll" if sys.platform == "win32" else ".so"
-    out = Path(out).with_suffix(suffix)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [cc, *cflags, "-shared", *(f"-D{d}" for d in defines), *map(str, sources), "-o", str(out), "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise KoopmpcError(f"the C compiler failed ({' '.join(cmd)}):\n{proc.stdout}{proc.stderr}")
-    return out
-
-
-def cached_solver_library(float_build: bool = False) -> Path:
-    """The QP solver alone (``kqp.c``) as a shared library, built once per source version in a cache folder."""
-    src = TEMPLATES / "kqp.c"
-    digest = hashlib.sha256(src.read_bytes() + (TEMPLATES / "kqp.h").read_bytes()
-                            + " ".join(DEFAULT_CFLAGS).encode()).hexdigest()[:16]
-    cache = Path(os.environ.get("KOOPMPC_CACHE", Path(tempfile.gettempdir()) / f"koopmpc-{os.getuid()}"))
-    out = cache / f"kqp-{digest}{'-float' if float_build else ''}.so"
-    if not out.exists():
-        tmp = out.with_name(f"{out.stem}-{os.getpid()}.so")
-        built = build_shared([src], tmp, defines=("KOOPMPC_FLOAT",) if float_build else ())
-        os.replace(built, out)
-    return out

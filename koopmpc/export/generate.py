@@ -1,7 +1,7 @@
 """Generate the C99 library of one fitted controller: data file, header and build files.
 
-The library (``templates/kmpc.c``, ``templates/kqp.c``) is generic; everything that belongs to
-one controller is precomputed here and written to ``kmpc_data.h`` (sizes) and ``kmpc_data.c``
+The library (``templates/kmpc.c``, the QP solver ``koopmpc/control/csrc/kqp.c``) is generic; all
+that belongs to one controller is precomputed here and written to ``kmpc_data.h`` (sizes) and ``kmpc_data.c``
 (``static const`` arrays):
 
 * the lift: the delay window (``Delays`` / ``Identity``), then the reduced model's projection;
@@ -28,9 +28,9 @@ from typing import Any
 import numpy as np
 import scipy.linalg as sla
 
+from koopmpc.control.kqp import csr_rows, inverse_cholesky
 from koopmpc.errors import KoopmpcError
-from koopmpc.export._build import TEMPLATES
-from koopmpc.export.qp_backend import csr_rows, inverse_cholesky
+from koopmpc.export._build import CSRC, TEMPLATES
 from koopmpc.files import write_bytes_atomic, write_text_atomic
 
 __all__ = ["controller_data", "write_library"]
@@ -257,5 +257,5 @@ def write_library(controller: Any, out_dir: str | Path, *, preview: bool = False
     ]
     write_text_atomic(out / "kmpc_data.c", "\n".join(body))
     for name in SOURCES:
-        write_bytes_atomic(out / name, (TEMPLATES / name).read_bytes())
+        write_bytes_atomic(out / name, ((CSRC if name.startswith("kqp") else TEMPLATES) / name).read_bytes())
     return out, description

@@ -1,0 +1,168 @@
+"""The exported controller's QP solver as a backend of :class:`koopmpc.control.MPC` (``solver="kqp"``).
+
+The solver (``csrc/kqp.c``, package data beside this module) is Goldfarb and Idnani's dual active-set method on the
+precomputed inverse Cholesky factor of the Hessian, keeping its active set and factorisation
+between solves; it is the solver inside the C library of :func:`koopmpc.export.export_c`, so a
+Python controller with ``solver="kqp"`` runs the same arithmetic. It is compiled once with the
+system C compiler (cached per source version) and called through ctypes.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import time
+from typing import Any, cast
+
+import numpy as np
+import scipy.sparse as sp
+
+from koopmpc.control._ccompile import cached_solver_library
+from koopmpc.control.qp import QPInfo
+from koopmpc.errors import KoopmpcError
+
+__all__ = ["KQP_STATUS", "KQPSolver"]
+
+KQP_STATUS = {1: "solved", -1: "primal infeasible", -4: "iteration limit reached", -8: "non-finite data"}
+_INF = 1e30
+
+
+class _KQP(ctypes.Structure):
+    _fields_ = [
+        ("nv", ctypes.c_int), ("nr", ctypes.c_int),
+        ("J0", ctypes.c_void_p), ("row_ptr", ctypes.c_void_p), ("row_idx", ctypes.c_void_p),
+        ("row_val", ctypes.c_void_p), ("max_iter", ctypes.c_int), ("tol", ctypes.c_double),
+        ("stage_vars", ctypes.c_int), ("stage_rows", ctypes.c_int), ("shift_after", ctypes.c_int),
+        *[(name, ctypes.c_void_p) for name in ("J", "R", "Hinv", "x", "d", "z", "r", "u", "tmp", "slack", "dummy",
+                                               "act", "pos", "list")],
+        ("nact", ctypes.c_int), ("status", ctypes.c_int), ("iterations", ctypes.c_int),
+        ("iterations_prev", ctypes.c_int),
+    ]  # fmt: skip
+
+
+def _library() -> Any:
+    lib = ctypes.CDLL(str(cached_solver_library()))
+    ptr = ctypes.c_void_p
+    lib.kqp_setup.argtypes = [ctypes.POINTER(_KQP), ctypes.c_int, ctypes.c_int, ptr, ptr, ptr, ptr, ptr, ptr]
+    lib.kqp_setup.restype = None
+    lib.kqp_solve.argtypes = [ctypes.POINTER(_KQP), ptr, ptr, ptr, ptr, ptr]
+    lib.kqp_solve.restype = ctypes.c_int
+    lib.kqp_duals.argtypes = [ctypes.POINTER(_KQP), ptr]
+    lib.kqp_duals.restype = None
+    lib.kqp_cold.argtypes = [ctypes.POINTER(_KQP)]
+    lib.kqp_mem_reals.argtypes = lib.kqp_mem_ints.argtypes = [ctypes.c_int, ctypes.c_int]
+    lib.kqp_mem_reals.restype = lib.kqp_mem_ints.restype = ctypes.c_size_t
+    return lib
+
+
+def inverse_cholesky(H: np.ndarray) -> np.ndarray:
+    """``J0 = L^-T`` (upper triangular) of ``H = L L'``; raises :class:`KoopmpcError` if ``H`` is not definite."""
+    import scipy.linalg as sla
+
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError as exc:
+        raise KoopmpcError("the QP Hessian H must be positive definite for solver 'kqp'") from exc
+    return sla.solve_triangular(L, np.eye(H.shape[0]), lower=True).T.copy()
+
+
+def csr_rows(A_ineq: Any, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(row_ptr, col_idx, values)`` of the general rows (int32, int32, float64), zeros dropped."""
+    if A_ineq is None:
+        return np.zeros(1, np.int32), np.zeros(0, np.int32), np.zeros(0)
+    A = sp.csr_matrix(A_ineq)
+    A.eliminate_zeros()
+    if A.shape[1] != nv:
+        raise KoopmpcError(f"A_ineq must have {nv} columns, got shape {A.shape}")
+    return A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(float)
+
+
+class KQPSolver:
+    """Dual active-set QP solver of the exported C controller (see the module docstring).
+
+    Parameters
+    ----------
+    tol : float
+        Constraint-violation tolerance in the rows' units (duty cycles for the MPC).
+    stage_vars : int
+        Variables per MPC stage (``m``; 0: no shifted warm start). With it, a solve that needed
+        more than ``shift_after`` iterations hands the next one its active set moved one stage
+        earlier (the MPC problem one sample later) instead of the set itself.
+    shift_after : int
+        See ``stage_vars``.
+
+    Notes
+    -----
+    Needs a positive definite ``H`` (the condensed MPC's is) and a C compiler at setup.
+    Measured against DAQP in ``benchmarks/bench_export.py`` (``docs/benchmarks.md``).
+    """
+
+    name = "kqp"
+    wants_warm_guess = False  # keeps its own active set
+
+    def __init__(self, tol: float = 1e-11, stage_vars: int = 0, shift_after: int = 8) -> None:
+        self.tol = float(tol)
+        self.stage_vars, self.shift_after = int(stage_vars), int(shift_after)
+        self._max_iter = 1000
+        self._s: _KQP | None = None
+
+    def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
+        # (scipy-stubs' issparse narrows to the abstract SparseABC, which declares no methods: cast back)
+        H = np.asarray(cast(Any, H).toarray() if sp.issparse(H) else H, dtype=float)
+        nv = H.shape[0]
+        self._J0 = np.asfortranarray(inverse_cholesky(0.5 * (H + H.T)))
+        self._H = H
+        self._rows = csr_rows(A_ineq, nv)
+        nr = self._rows[0].size - 1
+        l, u = np.asarray(l, float), np.asarray(u, float)
+        if l.shape != (nv + nr,) or u.shape != (nv + nr,):
+            raise KoopmpcError(f"l and u must have shape ({nv + nr},), got {l.shape} and {u.shape}")
+        self._lib = _library()
+        self._mem = np.zeros(self._lib.kqp_mem_reals(nv, nr))
+        self._imem = np.zeros(self._lib.kqp_mem_ints(nv, nr), dtype=np.intc)
+        self._s = _KQP()
+        self._lib.kqp_setup(ctypes.byref(self._s), nv, nr, self._J0.ctypes.data, *(a.ctypes.data for a in self._rows),
+                            self._mem.ctypes.data, self._imem.ctypes.data)
+        self._s.tol = self.tol
+        if self.stage_vars > 0:
+            if nv % self.stage_vars:
+                raise KoopmpcError(f"stage_vars = {self.stage_vars} does not divide the {nv} variables")
+            stages = nv // self.stage_vars
+            self._s.stage_vars = self.stage_vars
+            self._s.stage_rows = nr // (stages - 1) if stages > 1 else 0
+            self._s.shift_after = self.shift_after
+        self._s.max_iter = self._max_iter
+        self._nv, self._nr = nv, nr
+        self._set_bounds(l, u)
+        self._x = np.ctypeslib.as_array((ctypes.c_double * nv).from_address(self._s.x))
+        self._dual = np.zeros(nv + nr)
+
+    def _set_bounds(self, l: np.ndarray, u: np.ndarray) -> None:
+        self._l = np.ascontiguousarray(np.clip(l, -_INF, _INF), dtype=float)
+        self._u = np.ascontiguousarray(np.clip(u, -_INF, _INF), dtype=float)
+
+    def set_limits(self, *, max_iter: int | None, time_limit: float | None) -> None:
+        self._max_iter = 1000 if max_iter is None else int(max_iter)
+        if self._s is not None:
+            self._s.max_iter = self._max_iter
+
+    def solve(self, q, l=None, u=None, warm_start=None):
+        t0 = time.perf_counter()
+        assert self._s is not None, "KQPSolver.solve called before setup"
+        if l is not None or u is not None:
+            self._set_bounds(self._l if l is None else np.asarray(l, float),
+                             self._u if u is None else np.asarray(u, float))
+        if warm_start is None:
+            self._lib.kqp_cold(ctypes.byref(self._s))
+        q = np.ascontiguousarray(q, dtype=float)
+        nv = self._nv
+        lb, ub = self._l, self._u
+        flag = self._lib.kqp_solve(ctypes.byref(self._s), q.ctypes.data, lb.ctypes.data, ub.ctypes.data,
+                                   lb[nv:].ctypes.data, ub[nv:].ctypes.data)
+        elapsed = time.perf_counter() - t0
+        x = self._x.copy()
+        iters = int(self._s.iterations)
+        if flag != 1:
+            return x, QPInfo(KQP_STATUS.get(flag, f"status {flag}"), False, iters, elapsed, float("nan"))
+        self._lib.kqp_duals(ctypes.byref(self._s), self._dual.ctypes.data)
+        obj = float(0.5 * x @ (self._H @ x) + q @ x)
+        return x, QPInfo("solved", True, iters, elapsed, obj, self._dual.copy())
