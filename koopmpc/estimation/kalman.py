@@ -26,74 +26,23 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections import OrderedDict
 from typing import Any, Literal, cast
 
 import numpy as np
 
 from koopmpc._validation import as_array, check_shape, model_matrices, weight_matrix
 from koopmpc.errors import KoopmpcError, NumericalWarning
-from koopmpc.riccati import solve_dare
+from koopmpc.estimation.augmented import DEFAULT_DISTURBANCE_RATIO, DisturbanceModel, augmented_system
+from koopmpc.estimation.gains import MAX_CACHED_PATTERNS, PatternGains, SteadyStatePrior, correct_lost
+from koopmpc.estimation.gains import steady_state_prior as _solve_prior
+from koopmpc.estimation.gains import symmetric as _symmetric
+from koopmpc.estimation.startup import fill_missing_history, start_history
+from koopmpc.estimation.startup import rest_output as _rest_output
 
-__all__ = ["LiftedKalmanFilter", "fill_missing_history"]
+__all__ = ["DEFAULT_DISTURBANCE_RATIO", "MAX_CACHED_PATTERNS", "LiftedKalmanFilter", "fill_missing_history"]
 
-DisturbanceModel = Literal["output", "input"]
 FilterMode = Literal["time_varying", "steady_state"]
 RiccatiMethod = Literal["doubling", "scipy"]
-
-#: Patterns of lost markers whose one-off gains the steady-state filter keeps (least recently
-#: used ones are dropped beyond this).
-MAX_CACHED_PATTERNS = 256
-
-#: Default random-walk variance of a disturbance per sample, relative to the measurement noise
-#: (see :class:`LiftedKalmanFilter`): the disturbance settles in roughly ``1/sqrt(ratio)`` samples.
-DEFAULT_DISTURBANCE_RATIO = 1e-2
-
-
-def _symmetric(M: np.ndarray) -> np.ndarray:
-    return 0.5 * (M + M.T)
-
-
-# ---------------------------------------------------------------------- history filling
-def fill_missing_history(y_history: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
-    """Replace NaN in a measurement history, channel by channel.
-
-    Each NaN takes the last finite value before it in its column; NaN before a column's first
-    finite value take that first value; a column without any finite value takes
-    ``fallback[j]``.
-
-    Parameters
-    ----------
-    y_history : ndarray, shape (h, p)
-        Rows oldest first.
-    fallback : ndarray, shape (p,), optional
-        Values for columns that are entirely NaN (required only if there are such columns).
-
-    Returns
-    -------
-    ndarray, shape (h, p)
-        A finite copy.
-    """
-    y = np.array(y_history, dtype=float)
-    finite = np.isfinite(y)
-    if finite.all():
-        return y
-    h = y.shape[0]
-    rows = np.where(finite, np.arange(h)[:, None], -1)
-    last = np.maximum.accumulate(rows, axis=0)  # row of the last finite value at or before t
-    first = np.argmax(finite, axis=0)  # row of the first finite value (0 if none)
-    last = np.where(last < 0, first[None, :], last)
-    cols = np.broadcast_to(np.arange(y.shape[1]), y.shape)
-    out = y[last, cols]
-    empty = ~finite.any(axis=0)
-    if empty.any():
-        if fallback is None:
-            raise KoopmpcError(
-                f"y_history columns {np.flatnonzero(empty).tolist()} have no finite value and no "
-                "fallback was given"
-            )
-        out[:, empty] = np.asarray(fallback, dtype=float)[empty]
-    return out
 
 
 # ---------------------------------------------------------------------- the filter
@@ -201,9 +150,7 @@ class LiftedKalmanFilter:
         self._n, self._m, self._p = n, m, p
         self.rest_output: np.ndarray | None = None
         if rest_output is not None:
-            r = as_array(rest_output, "rest_output", ndim=1, allow_nan=True)
-            check_shape(r, (p,), "rest_output")
-            self.rest_output = r
+            self.rest_output = _rest_output(rest_output, p, "rest_output")
         self._mode: FilterMode = mode
         self._disturbance: DisturbanceModel | None = disturbance
         self._riccati_method: RiccatiMethod = riccati_method
@@ -212,31 +159,11 @@ class LiftedKalmanFilter:
         R = weight_matrix(measurement_noise, p, "measurement_noise", definite=True)
         self._R = R
 
-        # Augmented system x = [z; d]: x+ = F x + G u + w_x, y = H x + v.
-        n_d = {None: 0, "output": p, "input": m}[disturbance]
-        self._n_d = n_d
-        na = n + n_d
-        F = np.zeros((na, na))
-        F[:n, :n] = A
-        F[n:, n:] = np.eye(n_d)
-        G = np.zeros((na, m))
-        G[:n] = B
-        H = np.zeros((p, na))
-        H[:, :n] = C
-        Qa = np.zeros((na, na))
-        Qa[:n, :n] = Q
-        if disturbance == "output":
-            H[:, n:] = np.eye(p)  # y = C z + d
-        elif disturbance == "input":
-            F[:n, n:] = B  # z+ = A z + B (u + d)
-        if n_d:
-            if disturbance_noise is None:
-                Qd = self._default_disturbance_noise()
-            else:
-                Qd = weight_matrix(disturbance_noise, n_d, "disturbance_noise", definite=True)
-            Qa[n:, n:] = Qd
-        elif disturbance_noise is not None:
-            raise KoopmpcError("disturbance_noise was given but disturbance is None; set disturbance=")
+        # Augmented system x = [z; d]: x+ = F x + G u + w_x, y = H x + v (koopmpc.estimation.augmented)
+        aug = augmented_system(A, B, C, Q, R, disturbance, disturbance_noise)
+        self._n_d = aug.n_disturbance
+        F, G, H, Qa = aug.F, aug.G, aug.H, aug.Q
+        na = n + self._n_d
         self._F, self._G, self._H, self._Q = F, G, H, Qa
 
         self._x: np.ndarray | None = None  # filter state in "steady_state" mode
@@ -244,7 +171,8 @@ class LiftedKalmanFilter:
         self._diverged = False
         self._innovation = np.full(p, np.nan)
         self._P_prior_ss: np.ndarray | None = None  # steady-state prior covariance, lazily
-        self._gains: OrderedDict[bytes, np.ndarray] = OrderedDict()
+        self._prior: SteadyStatePrior | None = None
+        self._gains = PatternGains(MAX_CACHED_PATTERNS)
         self._last_pattern: np.ndarray | None = None  # finite entries of the last corrected y
         self._all_finite = np.ones(p, dtype=bool)  # that pattern when nothing was lost (read only)
         self._all_finite.flags.writeable = False
@@ -288,36 +216,12 @@ class LiftedKalmanFilter:
             riccati_method=riccati_method,
         )
 
-    def _default_disturbance_noise(self) -> np.ndarray:
-        r = np.diag(self._R)
-        if self._disturbance == "output":
-            return np.diag(DEFAULT_DISTURBANCE_RATIO * r)
-        gain = _steady_state_gain(self._A, self._B, self._C)
-        col = np.sum(gain**2, axis=0) / self._p
-        if not np.all(np.isfinite(col)) or np.any(col <= 0):
-            raise KoopmpcError(
-                "disturbance_noise must be given for disturbance='input': the model's steady-state "
-                "gain C (I - A)^-1 B has zero or non-finite columns"
-            )
-        return np.diag(DEFAULT_DISTURBANCE_RATIO * r.mean() / col)
-
     def _steady_state_prior(self) -> np.ndarray:
         """Prior covariance ``P`` of the converged filter (dual DARE), with ``P C'`` and ``C P C' + R``."""
         if self._P_prior_ss is None:
-            P, info = solve_dare(self._F.T, self._H.T, self._Q, self._R,
-                                 method="auto" if self._riccati_method == "doubling" else self._riccati_method)
-            if info["fallback"]:
-                warnings.warn(
-                    "the doubling solution of the filter's Riccati equation was rejected; "
-                    "scipy.linalg.solve_discrete_are was used instead",
-                    NumericalWarning,
-                    stacklevel=3,
-                )
-            self._P_prior_ss = P
-            self._PHt = P @ self._H.T
-            self._S = _symmetric(self._H @ self._PHt + self._R)
-            self._gain_full = np.linalg.solve(self._S, self._PHt.T).T
-            self._S_inv = _symmetric(np.linalg.inv(self._S))
+            prior = self._prior = _solve_prior(self._F, self._H, self._Q, self._R, self._riccati_method, stacklevel=3)
+            self._P_prior_ss, self._PHt, self._S = prior.P, prior.PHt, prior.S
+            self._gain_full, self._S_inv = prior.gain, prior.S_inv
         return self._P_prior_ss
 
     # ------------------------------------------------------------------ properties
@@ -504,27 +408,13 @@ class LiftedKalmanFilter:
             if u.ndim == 1:
                 u = u[None, :]
             check_shape(u, (None, self._m), "u_history")
-        empty = ~np.isfinite(y).any(axis=0)
         fallback = None
-        if empty.any():
+        if not np.isfinite(y).any(axis=0).all():  # a channel lost in the whole history
             if fallback_output is not None:
-                fallback = as_array(fallback_output, "fallback_output", ndim=1, allow_nan=True)
-                check_shape(fallback, (self._p,), "fallback_output")
+                fallback = _rest_output(fallback_output, self._p, "fallback_output")
             elif self.rest_output is not None:
                 fallback = self.rest_output
-            unknown = empty & (~np.isfinite(fallback) if fallback is not None else True)
-            if unknown.any():
-                u_last = u[-1] if u is not None and u.shape[0] else np.zeros(self._m)
-                steady = self._C @ _steady_state(self._A, self._B, u_last)
-                fallback = steady if fallback is None else np.where(np.isfinite(fallback), fallback, steady)
-                if warn:
-                    warnings.warn(
-                        f"y_history channels {np.flatnonzero(unknown).tolist()} have no finite value; "
-                        "using the model's steady-state output for them",
-                        NumericalWarning,
-                        stacklevel=2,
-                    )
-        y = fill_missing_history(y, fallback)
+        y = start_history(y, u, (self._A, self._B, self._C), fallback_output=fallback, warn=warn, stacklevel=2)
         if not callable(getattr(self.model, "lift", None)):
             raise KoopmpcError(
                 f"model must have a lift method (a KoopmanModel with observables), got {type(self.model).__name__}"
@@ -652,36 +542,15 @@ class LiftedKalmanFilter:
             innovation = y - self._H @ self._x
             self._x = self._x + self._gain_full @ innovation
         else:
-            lost = ~finite
-            if np.count_nonzero(lost) <= self._p // 2:
-                # few lost: the exact gain of the finite entries from the full gain and S^-1 (block inverse),
-                # K_s e_s = K w - K[:, l] (Sinv_ll^-1 (Sinv w)_l) with w = e on s, 0 on l; no per-pattern solve
-                w = np.where(finite, y - self._H @ self._x, 0.0)
-                Sinv = self._S_inv
-                g = np.linalg.solve(Sinv[np.ix_(lost, lost)], Sinv[lost] @ w)
-                self._x = self._x + self._gain_full @ w - self._gain_full[:, lost] @ g
-                innovation = w[finite]
-            else:
-                innovation = y[finite] - self._H[finite] @ self._x
-                self._x = self._x + self._gain(finite) @ innovation
+            assert self._prior is not None  # (solved at construction in "steady_state" mode)
+            self._x, innovation = correct_lost(cast(np.ndarray, self._x), y, finite, self._H, self._prior, self._gains)
         self._innovation[finite] = innovation
         self._last_pattern = finite
 
     def _gain(self, finite: np.ndarray) -> np.ndarray:
         """Steady-state gain for the finite entries ``finite`` (cached per pattern)."""
-        if finite.all():
-            return self._gain_full
-        key = np.packbits(finite).tobytes()
-        gain = self._gains.get(key)
-        if gain is None:
-            S = self._S[np.ix_(finite, finite)]
-            gain = np.linalg.solve(S, self._PHt[:, finite].T).T  # small (k, k): less overhead than scipy
-            self._gains[key] = gain
-            if len(self._gains) > MAX_CACHED_PATTERNS:
-                self._gains.popitem(last=False)
-        else:
-            self._gains.move_to_end(key)
-        return gain
+        assert self._prior is not None  # (solved at construction in "steady_state" mode)
+        return self._gains.gain(finite, self._prior)
 
     def __repr__(self) -> str:
         dist = f", disturbance={self._disturbance!r}" if self._disturbance else ""
@@ -689,16 +558,3 @@ class LiftedKalmanFilter:
             f"LiftedKalmanFilter(n_lift={self._n}, n_outputs={self._p}, n_inputs={self._m}, "
             f"mode={self._mode!r}{dist})"
         )
-
-
-# ---------------------------------------------------------------------- helpers
-def _steady_state(A: np.ndarray, B: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Lifted steady state ``(I - A)^-1 B u`` (least squares if ``I - A`` is singular)."""
-    z, *_ = np.linalg.lstsq(np.eye(A.shape[0]) - A, B @ u, rcond=None)
-    return z
-
-
-def _steady_state_gain(A: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """Output steady-state gain ``C (I - A)^-1 B``, shape ``(p, m)``."""
-    X, *_ = np.linalg.lstsq(np.eye(A.shape[0]) - A, B, rcond=None)
-    return C @ X
