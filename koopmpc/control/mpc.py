@@ -13,16 +13,15 @@ subject to ``z_{k+1} = A z_k + B (M u_k + c)`` (the lifted model, paper eq. lift
 ``|u_k - u_{k-1}| <= du_max`` (``u_{-1}`` = the input applied last) and optionally
 ``y_lower - s <= C z_k <= y_upper + s``, ``s >= 0``. The QP data are built at construction
 (:mod:`koopmpc.control.condensed`); a step only forms the linear term and calls a backend
-(:mod:`koopmpc.control.qp`).
+(:mod:`koopmpc.control.qp`). The construction pieces (arguments checked, terminal cost, target
+maps, backend factory) are :mod:`koopmpc.control.mpc_setup`, the status and plan types
+:mod:`koopmpc.control.mpc_types`, the cvxpy constraints :mod:`koopmpc.control.mpc_cvxpy`.
 """
 
 from __future__ import annotations
 
-import copy
 import math
 import time
-import warnings
-from dataclasses import dataclass
 from typing import Any, Literal, cast
 
 import numpy as np
@@ -30,82 +29,25 @@ import numpy as np
 from koopmpc._validation import as_array, model_matrices, positive_float, positive_int, weight_matrix
 from koopmpc.control.condensed import MPCData, ParametricQP, condensed_qp, cost_scale
 from koopmpc.control.input_map import InputMap
-from koopmpc.control.qp import CvxpySolver, QPInfo, QPSolver, make_solver
+from koopmpc.control.mpc_cvxpy import CvxpyConstraints
+from koopmpc.control.mpc_setup import (
+    backend_factory,
+    check_hessian,
+    check_vector,
+    parse_output_bounds,
+    parse_rate,
+    target_maps,
+    terminal_weight,
+)
+from koopmpc.control.mpc_types import Fallback, MPCPlan, MPCStatus
+from koopmpc.control.qp import CvxpySolver, QPInfo, QPSolver
 from koopmpc.control.sparse import sparse_qp
 from koopmpc.control.steady_state import SteadyStateSolver
-from koopmpc.errors import KoopmpcError, NumericalWarning
-from koopmpc.riccati import solve_dare
+from koopmpc.errors import KoopmpcError
 
 __all__ = ["MPC", "MPCPlan", "MPCStatus"]
 
-Fallback = Literal["shifted_plan", "reference_input"]
-
-
-@dataclass(slots=True)
-class MPCStatus:
-    """What the last solve did.
-
-    Attributes
-    ----------
-    solver : str
-        Backend name.
-    status : str
-        Backend status text (``"solved"`` on success), or the error a backend raised.
-    success : bool
-        Whether the QP was solved (otherwise a fallback was used).
-    iterations : int
-        Backend iterations.
-    solve_time_s : float
-        Wall time of the backend call, seconds.
-    step_time_s : float
-        Wall time of the whole call (linear term, solve, projection), seconds.
-    objective : float
-        The cost ``J`` of the solver's plan up to the terms that do not depend on the inputs
-        (physical units; NaN when the solve failed).
-    fallback : {None, "shifted_plan", "reference_input"}
-        ``None`` when the QP solution was used; otherwise the previous plan shifted by one step,
-        or the steady-state input ``u_ref`` projected onto the bounds.
-    formulation : str
-        ``"condensed"`` or ``"sparse"``.
-    """
-
-    solver: str
-    status: str
-    success: bool
-    iterations: int
-    solve_time_s: float
-    step_time_s: float
-    objective: float
-    fallback: Fallback | None
-    formulation: str
-
-
-@dataclass(frozen=True)
-class MPCPlan:
-    """The whole optimised input sequence and its predicted outputs.
-
-    Attributes
-    ----------
-    u : numpy.ndarray of shape (N, m)
-        Inputs ``u_0..u_{N-1}`` (``u[0]`` projected onto the first move's feasible set, the others
-        onto the bounds).
-    y : numpy.ndarray of shape (N, p)
-        Predicted outputs ``C z_k + d``, ``k = 1..N``, of the model under ``u``.
-    u_ref : numpy.ndarray of shape (m,) or (N, m)
-        The steady-state input the cost pulls toward (per stage with reference preview).
-    cost : float
-        ``J`` of ``u`` (physical units, all terms).
-    status : MPCStatus
-    """
-
-    u: np.ndarray
-    y: np.ndarray
-    u_ref: np.ndarray
-    cost: float
-    status: MPCStatus
-
-
-class MPC:
+class MPC(CvxpyConstraints):
     r"""Constrained model predictive control of a lifted (Koopman) model.
 
     Minimises over ``u_0..u_{N-1}``::
@@ -228,8 +170,8 @@ class MPC:
         self.S = weight_matrix(S, m, "S")
         Bu, w = B @ M, B @ c
         self._lower, self._upper = input_map.lower, input_map.upper
-        self.du_max = self._parse_rate(du_max, m)
-        y_lower, y_upper = self._parse_output_bounds(output_bounds, p)
+        self.du_max = parse_rate(du_max, m)
+        y_lower, y_upper = parse_output_bounds(output_bounds, p)
         if soft_penalty is None:
             soft_penalty = 1e4 * N * max(1.0, float(np.linalg.norm(self.Q, 2)))
         self.soft_penalty = positive_float(soft_penalty, "soft_penalty")
@@ -241,8 +183,8 @@ class MPC:
         self._targets = SteadyStateSolver(model, input_map=input_map)
         self._fixed_u_ref = None if u_ref is None else input_map.require_within(self._check_vector(u_ref, m, "u_ref"),
                                                                                   "u_ref")
-        P = self._terminal_weight(terminal_cost, A, Bu, C, n)
-        u_ref0, K_u, z_ref0, K_z = self._target_maps(P is not None)
+        P = terminal_weight(terminal_cost, A, Bu, C, self.Q, self.R)
+        u_ref0, K_u, z_ref0, K_z = target_maps(self._targets, self._fixed_u_ref, p, m, n, P is not None)
 
         data = MPCData(
             A=A, B_u=Bu, w=w, C=C, horizon=N, Q=self.Q, R=self.R, S=self.S, P=P,
@@ -254,22 +196,12 @@ class MPC:
         self._u_ref0, self._K_u = u_ref0, K_u
         self._build = condensed_qp if formulation == "condensed" else sparse_qp
         self.qp = self._build(data)
-        self._check_hessian(self.qp)
+        check_hessian(self.qp)
 
         if solver is None:
             solver = "daqp" if formulation == "condensed" else "osqp"
-        options = dict(solver_options or {})
-        if isinstance(solver, str):
-            if solver.lower() == "daqp" and formulation == "sparse":
-                raise KoopmpcError("solver 'daqp' is dense: use formulation='condensed' with it")
-            self._make_backend = lambda: make_solver(solver, **options)
-        else:  # a user's backend object: the QP without u_{-1} gets a fresh copy of it
-            make_solver(solver)  # checks the interface
-            try:
-                template = copy.deepcopy(solver)
-                self._make_backend = lambda: copy.deepcopy(template)
-            except Exception:  # e.g. a backend that holds an already set-up C workspace
-                self._make_backend = type(solver)
+        # a user's backend object: the QP without u_{-1} gets a fresh copy of it
+        self._make_backend = backend_factory(solver, formulation, dict(solver_options or {}))
         self.backend = self._setup_backend(self._make_backend() if isinstance(solver, str) else solver, self.qp)
         self._free: tuple[ParametricQP, QPSolver] | None = None  # QP without u_{-1}, built on first use
         self._extra_constraints: list[Any] = []
@@ -279,99 +211,7 @@ class MPC:
         self.reset()
 
     # ------------------------------------------------------------------ construction helpers
-    @staticmethod
-    def _check_vector(value: Any, size: int, name: str) -> np.ndarray:
-        arr = as_array(value, name, ndim=(0, 1))
-        arr = np.broadcast_to(arr, (size,)).copy() if arr.ndim == 0 else arr
-        if arr.shape != (size,):
-            raise KoopmpcError(f"{name} must have shape ({size},), got {arr.shape}")
-        return arr
-
-    @staticmethod
-    def _parse_rate(du_max: Any, m: int) -> np.ndarray | None:
-        if du_max is None:
-            return None
-        arr = np.array(du_max, dtype=float)
-        if arr.ndim == 0:
-            arr = np.full(m, float(arr))
-        if arr.shape != (m,):
-            raise KoopmpcError(f"du_max must be a scalar or have shape ({m},), got {arr.shape}")
-        if np.isnan(arr).any() or np.any(arr <= 0):
-            raise KoopmpcError(f"du_max must be > 0 (inf for unlimited), got {arr.tolist()}")
-        return arr
-
-    @staticmethod
-    def _parse_output_bounds(bounds: Any, p: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-        if bounds is None:
-            return None, None
-        try:
-            lower, upper = bounds
-        except (TypeError, ValueError) as exc:
-            raise KoopmpcError("output_bounds must be a pair (lower, upper)") from exc
-        out = []
-        for name, value in (("output_bounds lower", lower), ("output_bounds upper", upper)):
-            arr = np.array(value, dtype=float)
-            arr = np.full(p, float(arr)) if arr.ndim == 0 else arr
-            if arr.shape != (p,) or np.isnan(arr).any():
-                raise KoopmpcError(f"{name} must be a scalar or have shape ({p},) without NaN, got {arr.shape}")
-            out.append(arr)
-        if np.any(out[0] > out[1]):
-            raise KoopmpcError("output_bounds lower must not exceed upper")
-        if np.all(np.isinf(out[0])) and np.all(np.isinf(out[1])):
-            return None, None
-        return out[0], out[1]
-
-    def _terminal_weight(self, terminal_cost: Any, A, Bu, C, n: int) -> np.ndarray | None:
-        if terminal_cost is None:
-            return None
-        if isinstance(terminal_cost, str):
-            if terminal_cost != "lqr":
-                raise KoopmpcError(f"terminal_cost must be None, 'lqr' or an (n, n) matrix, got {terminal_cost!r}")
-            R = weight_matrix(self.R, self.n_inputs, "R", definite=True)  # the Riccati needs R > 0
-            Qz = C.T @ self.Q @ C
-            P, _ = solve_dare(A, Bu, Qz, R)
-            # the output sum already weighs y_N, so the cost-to-go beyond it is P - C'QC (PSD)
-            P = P - Qz
-            return 0.5 * (P + P.T)
-        P = as_array(terminal_cost, "terminal_cost", ndim=2)
-        if P.shape != (n, n):
-            raise KoopmpcError(f"terminal_cost must have shape ({n}, {n}), got {P.shape}")
-        return weight_matrix(P, n, "terminal_cost")
-
-    def _target_maps(self, with_state: bool):
-        """``u_ref = u_ref0 + K_u y_t`` and ``z_ref = z_ref0 + K_z y_t`` (affine: probed at 0 and unit vectors)."""
-        p, m = self.n_outputs, self.n_inputs
-        fixed = self._fixed_u_ref
-        base = self._targets.solve(np.zeros(p), u_ref=fixed, warn=False)
-        K_u, K_z = np.zeros((m, p)), np.zeros((self.n_lift, p)) if with_state else None
-        for j in range(p):
-            e = np.zeros(p)
-            e[j] = 1.0
-            ss = self._targets.solve(e, u_ref=fixed, warn=False)
-            if fixed is None:
-                K_u[:, j] = ss.u_ref - base.u_ref
-            if with_state:
-                assert K_z is not None  # (made above when with_state)
-                K_z[:, j] = ss.z_ref - base.z_ref
-        u_ref0 = base.u_ref if fixed is None else fixed
-        return u_ref0, K_u, (base.z_ref if with_state else None), K_z
-
-    @staticmethod
-    def _check_hessian(qp: ParametricQP, warn: bool = True) -> None:
-        if qp.formulation != "condensed":
-            return
-        try:
-            np.linalg.cholesky(qp.H)
-        except np.linalg.LinAlgError:
-            ridge = 1e-9 * float(np.mean(np.diag(qp.H)) or 1.0)
-            qp.H[np.diag_indices_from(qp.H)] += ridge
-            if not warn:
-                return
-            warnings.warn(
-                f"the MPC Hessian is singular (R = 0 and S = 0?); added a ridge {ridge:.3g} to solve it",
-                NumericalWarning,
-                stacklevel=3,
-            )
+    _check_vector = staticmethod(check_vector)
 
     def _setup_backend(self, backend: QPSolver, qp: ParametricQP) -> QPSolver:
         if not all(hasattr(backend, k) for k in ("setup", "solve", "set_limits")):
@@ -460,7 +300,7 @@ class MPC:
             return self.qp, self.backend
         if self._free is None:  # u_{-1} unknown: no rate term on the first move
             qp = self._build(self._data, first_move_free=True)
-            self._check_hessian(qp, warn=False)  # said once at construction
+            check_hessian(qp, warn=False)  # said once at construction
             self._free = (qp, self._setup_backend(self._make_backend(), qp))
         return self._free
 
@@ -625,54 +465,6 @@ class MPC:
             dz = self._z_terminal - z_ref
             cost += dz @ self._data.P @ dz
         return float(cost)
-
-    # ------------------------------------------------------------------ cvxpy extensions
-    def add_constraints(self, constraints: Any) -> None:
-        """Add cvxpy constraints to every later solve (``solver="cvxpy"`` only).
-
-        Parameters
-        ----------
-        constraints : callable
-            ``constraints(U, Y) -> list of cvxpy constraints`` with the cvxpy expressions
-            ``U (N, m)`` of the inputs and ``Y (N, p)`` of the predicted model outputs
-            ``C z_k`` (``k = 1..N``, the current state enters as a Parameter). The first move
-            returned by :meth:`step` is still projected onto the bounds and rate limits only.
-        """
-        if getattr(self.backend, "name", None) != "cvxpy":
-            raise KoopmpcError("add_constraints needs solver='cvxpy'")
-        if not callable(constraints):
-            raise KoopmpcError(f"constraints must be a callable (U, Y) -> list, got {type(constraints).__name__}")
-        self._extra_constraints.append(constraints)
-        instances = [(self.qp, self.backend)] + ([self._free] if self._free is not None else [])
-        for qp, backend in instances:
-            self._apply_constraints(backend, qp, constraints)
-        self._x_prev = None
-
-    def cvxpy_variables(self) -> dict[str, Any]:
-        """The cvxpy objects of the main problem: ``problem``, ``x``, ``U (N, m)``, ``Y (N, p)``, ``z``."""
-        if getattr(self.backend, "name", None) != "cvxpy":
-            raise KoopmpcError("cvxpy_variables needs solver='cvxpy'")
-        backend = cast(CvxpySolver, self.backend)  # (checked by name above)
-        U, Y = self._expressions(backend, self.qp)
-        return {"problem": backend.problem, "x": backend.x, "U": U, "Y": Y, "z": backend.parameters["z"]}
-
-    def _expressions(self, backend: Any, qp: ParametricQP) -> tuple[Any, Any]:
-        import cvxpy as cp
-
-        N, m, n = self.horizon, self.n_inputs, self.n_lift
-        z = self._z_parameter = backend.add_parameter("z", (n,))
-        x = backend.x
-        U = cp.reshape(x[: qp.n_u], (N, m), order="C")
-        pred = qp.prediction
-        if qp.formulation == "condensed":
-            Y = cp.reshape(pred["Phi"] @ z + pred["Gamma"] @ x[: qp.n_u] + pred["psi"], (N, -1), order="C")
-        else:
-            Y = cp.reshape(x[qp.n_u : qp.n_u + N * n], (N, n), order="C") @ pred["C"].T
-        return U, Y
-
-    def _apply_constraints(self, backend: Any, qp: ParametricQP, fn: Any) -> None:
-        U, Y = self._expressions(backend, qp)
-        backend.add_constraints(list(fn(U, Y)))
 
     def __repr__(self) -> str:
         return (
