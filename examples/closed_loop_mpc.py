@@ -22,7 +22,8 @@ from pathlib import Path
 
 from koopmpc.datasets import paper_dataset
 from koopmpc.errors import NumericalWarning
-from koopmpc.experiments.closed_loop_study import StudyContext, run_closed_loop_study
+from koopmpc.experiments.closed_loop_study import run_closed_loop_study
+from koopmpc.experiments.context import StudyContext
 from koopmpc.experiments.observables_study import add_marker_noise
 from koopmpc.files import write_json_atomic, write_text_atomic
 from koopmpc.fit import fit_hdmd
@@ -68,14 +69,15 @@ def main(argv: list[str] | None = None) -> dict:
     ctx = StudyContext(config=config, out=out, executor=executor, data={"train": train, "verify": verify},
                        models=models)
     try:
-        result = run_closed_loop_study(ctx)
+        section, _by_model = run_closed_loop_study(ctx)
     finally:
         if executor is not None:
             executor.close()
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "report.md", result["report"])
-    write_json_atomic(out / "summary.json", {k: v for k, v in result.items() if k != "report"})
-    print(result["report"])
+    result = {"poses": section.poses, "bounds_violations": section.bounds_violations, **section.summary}
+    write_text_atomic(out / "report.md", section.report)
+    write_json_atomic(out / "summary.json", result)
+    print(section.report)
     print(f"total {time.perf_counter() - t0:.1f} s; results in {out}/")
     return result
 

@@ -27,8 +27,8 @@ import numpy as np
 from koopmpc.control import InputMap, KoopmanController
 from koopmpc.data import Dataset
 from koopmpc.errors import NumericalWarning
-from koopmpc.experiments.closed_loop import ArmSpec
 from koopmpc.model import KoopmanModel
+from koopmpc.plants import ArmSpec
 
 SAMPLE_S = 1.0 / 30.0
 

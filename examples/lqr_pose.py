@@ -18,7 +18,8 @@ from threadpoolctl import threadpool_limits
 
 from koopmpc import Delays, NumericalWarning, fit_hdmd
 from koopmpc.datasets import paper_dataset
-from koopmpc.experiments.poses import ArmFactory, choose_poses, make_lqr, run_lqr_pose
+from koopmpc.experiments.poses import choose_poses, make_lqr, run_lqr_pose
+from koopmpc.plants import ArmSpec
 from koopmpc.spectral import reduce, spectrum
 
 
@@ -51,7 +52,7 @@ def run(args: argparse.Namespace) -> None:
         spec = spectrum(full, train)
         models = {"full": full} | {str(n): reduce(full, n, train, spectrum=spec) for n in modes}
 
-    arm_factory = ArmFactory(seed=args.seed + 101, marker_noise_mm=0.1)
+    arm_factory = ArmSpec(seed=args.seed + 101, marker_noise_mm=0.1, dropout=0.0)
     rest = arm_factory()
     rest.reset()
     poses = choose_poses(verify, seed=args.seed, rest_y=rest.markers_mm)

@@ -18,6 +18,10 @@ kind ran it:
     ``"tcp://10.0.0.5:8786"``, an existing ``Client`` or ``LocalCluster``, or, when no
     scheduler is given, a ``LocalCluster`` started for this executor and closed with it.
 
+The studies hand their work over as *tasks*: picklable objects (frozen dataclasses) with a
+``run()`` method that carry everything the work needs (:class:`Task`); :func:`run_tasks` runs
+a list of them on an executor, or in this process, and returns the results in task order.
+
 Determinism: results are identical bit for bit across the three kinds because every call
 runs with the same number of BLAS threads (``blas_threads``, default 1, set with
 threadpoolctl; OpenBLAS sums in a different order with 2 threads than with 1, which changes
@@ -33,13 +37,14 @@ import multiprocessing
 import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ProcessPoolExecutor, as_completed
-from typing import Any, Literal, TypeVar
+from typing import Any, Literal, Protocol, TypeVar
 
 from koopmpc._validation import positive_int
 from koopmpc.errors import KoopmpcError, require
 
 T = TypeVar("T")
 R = TypeVar("R")
+R_co = TypeVar("R_co", covariant=True)
 
 ExecutorKind = Literal["sequential", "process", "dask"]
 
@@ -370,11 +375,66 @@ def get_executor(
     raise KoopmpcError(f"kind must be 'sequential', 'process' or 'dask', got {kind!r}")
 
 
+
+class Task(Protocol[R_co]):
+    """One unit of a study's parallel work: a picklable object (a frozen dataclass) with ``run()``.
+
+    Everything the work needs is in its fields (models, arms, seeds), so it runs the same in
+    this process, a worker process or on a Dask worker.
+    """
+
+    def run(self) -> R_co:
+        """Do the work; the result must be picklable."""
+        ...
+
+
+def run_task(task: Task[R]) -> R:
+    """``task.run()`` (top level, so that every executor can send it to workers)."""
+    return task.run()
+
+
+def run_tasks(tasks: Iterable[Task[R]], executor: Executor | None = None, *, desc: str | None = None) -> list[R]:
+    """Run every task on ``executor`` (in this process when None); results in task order.
+
+    Parameters
+    ----------
+    tasks : iterable of Task
+        Picklable objects with ``run()``.
+    executor : Executor, optional
+        From :func:`get_executor`. None runs the tasks here, one after the other, with one BLAS
+        thread as in the workers (the same numbers either way) and no progress bar.
+    desc : str, optional
+        Label of the executor's progress bar.
+
+    Returns
+    -------
+    list
+        ``[task.run() for task in tasks]``.
+
+    Examples
+    --------
+    >>> from dataclasses import dataclass
+    >>> @dataclass(frozen=True)
+    ... class Square:
+    ...     x: int
+    ...     def run(self) -> int:
+    ...         return self.x * self.x
+    >>> run_tasks([Square(2), Square(3)])
+    [4, 9]
+    """
+    if executor is None:
+        with SequentialExecutor(progress=False) as sequential:
+            return sequential.map(run_task, tasks, desc=desc)
+    return executor.map(run_task, tasks, desc=desc)
+
 __all__ = [
     "DaskExecutor",
     "Executor",
     "ExecutorKind",
     "ProcessExecutor",
     "SequentialExecutor",
+    "Task",
     "get_executor",
+    "run_task",
+    "run_tasks",
 ]

@@ -17,6 +17,7 @@ Steps (each writes figures and adds its numbers to ``summary.json`` and ``report
 from __future__ import annotations
 
 import json
+import re
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -24,15 +25,27 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from koopmpc._json import to_jsonable
-from koopmpc.data import Dataset
+from koopmpc.datasets import paper_dataset
 from koopmpc.errors import NumericalWarning
+from koopmpc.experiments.closed_loop_study import run_closed_loop_study
+from koopmpc.experiments.context import StudyContext
 from koopmpc.experiments.observables_study import add_marker_noise, run_observables_study
+from koopmpc.experiments.poses import run_pose_study
 from koopmpc.experiments.reconstruction import run_reconstruction
+from koopmpc.experiments.reduction_study import run_reduction_spectrum, run_tradeoff
+from koopmpc.experiments.selection_study import run_selection_study
 from koopmpc.files import write_bytes_atomic, write_text_atomic
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays
+from koopmpc.parallel import ExecutorKind, get_executor
+from koopmpc.plants import ArmParameters
+from koopmpc.plotting.plant import plot_plant_behaviour
+from koopmpc.plotting.spectral import plot_eigenvalues
+from koopmpc.plotting.study import plot_convergence, plot_noise_sweep, plot_reconstruction
+from koopmpc.spectral import reduce, spectrum
 
 
 @dataclass
@@ -103,30 +116,14 @@ class ReproduceConfig:
         )
 
 
-class _Context:
-    """What the steps share: config, output folder, data, models, summary and report."""
-
-    def __init__(self, config: ReproduceConfig, out: Path, executor: Any) -> None:
-        self.config = config
-        self.out = out
-        self.executor = executor
-        self.summary: dict[str, Any] = {}
-        self.report: list[str] = []
-        self.figures: dict[str, str] = {}
-        self.data: dict[str, Dataset] = {}
-        self.models: dict[str, Any] = {}
-        self.shared: dict[str, Any] = {}  # results one step hands to a later one (e.g. chosen poses)
-
-    def figure(self, key: str, path: Path) -> str:
-        rel = str(path.relative_to(self.out))
-        self.figures[key] = rel
-        return rel
+def _config(ctx: StudyContext) -> ReproduceConfig:
+    """The reproduction's own settings (the studies read only the :class:`StudyConfig` part)."""
+    assert isinstance(ctx.config, ReproduceConfig)  # (run_reproduction builds the context)
+    return ctx.config
 
 
-def _step_data(ctx: _Context) -> None:
-    from koopmpc.datasets import paper_dataset
-
-    c = ctx.config
+def _step_data(ctx: StudyContext) -> None:
+    c = _config(ctx)
     clean = paper_dataset(duration_s=c.duration_s, marker_noise_mm=0.0, seed=c.seed, progress=True)
     train_clean, verify_clean = clean.split(0.5, per_episode=True)
     ctx.data.update(train_clean=train_clean, verify_clean=verify_clean)
@@ -151,17 +148,13 @@ def _step_data(ctx: _Context) -> None:
     )
 
 
-def _step_plant_figure(ctx: _Context) -> None:
-    from koopmpc.plotting.plant import plot_plant_behaviour
-
+def _step_plant_figure(ctx: StudyContext) -> None:
     path = plot_plant_behaviour(ctx.out / "plant_behaviour.png", seed=ctx.config.seed)
     ctx.report.append(f"### The simulated arm\n\n![plant]({ctx.figure('plant', path)})\n")
 
 
-def _step_study(ctx: _Context) -> None:
-    from koopmpc.plotting.study import plot_convergence, plot_noise_sweep
-
-    c = ctx.config
+def _step_study(ctx: StudyContext) -> None:
+    c = _config(ctx)
     study = run_observables_study(
         ctx.data["train"], ctx.data["verify"], delays=c.delays, monomial_orders=c.monomial_orders,
         sample_counts=c.sample_counts, executor=ctx.executor,
@@ -188,9 +181,6 @@ def _step_study(ctx: _Context) -> None:
         rows.extend(part.rows)
     f_noise = plot_noise_sweep(rows, ctx.out / "noise_sweep.png")
     # the arm without imperfections (no valve play, constant supply, no creep), noise-free markers
-    from koopmpc.datasets import paper_dataset
-    from koopmpc.plants import ArmParameters
-
     clean_arm = paper_dataset(duration_s=c.duration_s, marker_noise_mm=0.0, seed=c.seed,
                               params=ArmParameters.clean(), progress=True)
     tr_clean, ve_clean = clean_arm.split(0.5, per_episode=True)
@@ -261,7 +251,7 @@ def _fmt(x: Any) -> str:
     return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.3g}"
 
 
-def _step_model(ctx: _Context) -> None:
+def _step_model(ctx: StudyContext) -> None:
     c = ctx.config
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumericalWarning)
@@ -273,9 +263,7 @@ def _step_model(ctx: _Context) -> None:
                             "one_step_error": err.as_dict(), "fit_info": model.fit_info}
 
 
-def _step_reconstruction(ctx: _Context) -> None:
-    from koopmpc.plotting.study import plot_reconstruction
-
+def _step_reconstruction(ctx: StudyContext) -> None:
     steps_episode = ctx.data["verify"].episodes[-1]  # the random-steps regime
     rec = run_reconstruction(ctx.models["full"], steps_episode, duration_s=20.0)
     path = plot_reconstruction(rec, ctx.out / "reconstruction.png")
@@ -293,11 +281,8 @@ def _step_reconstruction(ctx: _Context) -> None:
     )
 
 
-def _step_spectrum(ctx: _Context) -> None:
-    from koopmpc.plotting.spectral import plot_eigenvalues
-    from koopmpc.spectral import reduce, spectrum
-
-    c = ctx.config
+def _step_spectrum(ctx: StudyContext) -> None:
+    c = _config(ctx)
     model = ctx.models["full"]
     spec = spectrum(model, ctx.data["train"])
     kept = np.argsort(spec.power)[::-1][: c.n_modes_kept]
@@ -315,10 +300,9 @@ def _step_spectrum(ctx: _Context) -> None:
     ctx.summary["spectrum"] = {"n_unstable": n_unstable, "max_abs_eigenvalue": float(np.abs(spec.eigenvalues).max())}
     lines = ["| model | paper's e_RMS | ratio of sums | RMSE (mm) |", "|---|---|---|---|"]
     lines += [f"| {k} | {_fmt(v['rms'])} | {_fmt(v['aggregate'])} | {_fmt(v['rmse'])} |" for k, v in errors.items()]
-    from koopmpc.experiments.reduction_study import run_reduction_spectrum
-
-    others = run_reduction_spectrum(ctx, spec)  # adds the best method's models to ctx.models
-    ctx.summary["reduction"] = others["summary"]
+    others, ctx.reduction = run_reduction_spectrum(ctx, spec)
+    ctx.models.update(ctx.reduction.control_models)  # the best method's models join the control studies
+    ctx.summary.update(others.summary)
     ctx.report.append(
         "## 4. Koopman spectrum and mode selection (Fig. eig)\n\n"
         "**Paper:** eigenvalues with bubble size by mode power; the 35 most powerful modes (green) are kept "
@@ -326,44 +310,28 @@ def _step_spectrum(ctx: _Context) -> None:
         f"**Here:** {model.n_lift} eigenvalues of the 10-delay model, {n_unstable} outside the unit circle; "
         f"the {c.n_modes_kept} most powerful highlighted. One-step errors of the reduced models on the "
         "verification half:\n\n" + "\n".join(lines) + f"\n\n![eig]({ctx.figure('eig', path)})\n\n"
-        + others["report"]
+        + others.report
     )
 
 
-def _step_poses(ctx: _Context) -> None:
-    from koopmpc.experiments.poses import run_pose_study
-
-    result = run_pose_study(ctx)
-    ctx.summary.setdefault("poses", {}).update(result["poses"])
-    ctx.summary["bounds_violations"] = ctx.summary.get("bounds_violations", 0) + result["bounds_violations"]
-    ctx.report.append(result["report"])
+def _step_poses(ctx: StudyContext) -> None:
+    section, ctx.open_loop = run_pose_study(ctx)
+    ctx.add(section)
 
 
-def _step_closed_loop(ctx: _Context) -> None:
-    from koopmpc.experiments.closed_loop_study import run_closed_loop_study
-
-    result = run_closed_loop_study(ctx)
-    for pose, entries in result["poses"].items():
-        ctx.summary.setdefault("poses", {}).setdefault(pose, {}).update(entries)
-    ctx.summary["bounds_violations"] = ctx.summary.get("bounds_violations", 0) + result["bounds_violations"]
-    ctx.summary.update(result.get("extra", {}))
-    ctx.report.append(result["report"])
+def _step_closed_loop(ctx: StudyContext) -> None:
+    section, ctx.closed_loop_by_model = run_closed_loop_study(ctx, open_loop=ctx.open_loop)
+    ctx.add(section)
 
 
-def _step_selection(ctx: _Context) -> None:
-    from koopmpc.experiments.selection_study import run_selection_study
-
+def _step_selection(ctx: StudyContext) -> None:
     result = run_selection_study(ctx)
     ctx.summary["selection"] = result["summary"]
     ctx.report.append(result["report"])
 
 
-def _step_reduction_tradeoff(ctx: _Context) -> None:
-    from koopmpc.experiments.reduction_study import run_tradeoff
-
-    result = run_tradeoff(ctx)
-    ctx.summary["reduction_tradeoff"] = result["summary"]
-    ctx.report.append(result["report"])
+def _step_reduction_tradeoff(ctx: StudyContext) -> None:
+    ctx.add(run_tradeoff(ctx, ctx.reduction, ctx.closed_loop_by_model))
 
 
 STEPS = (
@@ -400,20 +368,16 @@ def run_reproduction(
     dict
         The summary written to ``summary.json``.
     """
-    from koopmpc.parallel import ExecutorKind, get_executor
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    from threadpoolctl import threadpool_limits
-
     timings: dict[str, float] = {}
     # one BLAS thread in this process as in the workers: results are then bit-identical
     # whichever executor runs the sweeps, and two processes do not oversubscribe two cores
     with threadpool_limits(limits=1, user_api="blas"), get_executor(
         cast(ExecutorKind, executor), max_workers=config.workers, scheduler=scheduler
     ) as ex:
-        ctx = _Context(config, out, ex)
+        ctx = StudyContext(config=config, out=out, executor=ex)
         ctx.summary["bounds_violations"] = 0
         for name, step in STEPS:
             if name == "closed-loop MPC" and not config.closed_loop:
@@ -445,8 +409,6 @@ def export_report(out: str | Path, docs_dir: str | Path, *, command: str) -> Pat
     Images go to ``docs_dir/img/reproduction/`` and the links are rewritten; the page starts
     with the command that produced it.
     """
-    import re
-
     out, docs_dir = Path(out), Path(docs_dir)
     img = docs_dir / "img" / "reproduction"
     img.mkdir(parents=True, exist_ok=True)

@@ -17,10 +17,11 @@ from hypothesis import strategies as st
 from koopmpc.control import LQR, InputMap, KoopmanController
 from koopmpc.data import Dataset
 from koopmpc.estimation import LiftedKalmanFilter, NoiseModel, noise_model
-from koopmpc.experiments.closed_loop import ArmSpec, Push, arm_controller, run_pose_controller
+from koopmpc.experiments.closed_loop import arm_controller, run_pose_controller
 from koopmpc.loop import run_open_loop
 from koopmpc.model import KoopmanModel
 from koopmpc.observables import Delays, Identity, Projected
+from koopmpc.plants import ArmSpec, Push
 
 A = np.array([[0.8, 0.1], [0.0, 0.7]])
 B = np.array([[0.5, 0.0], [0.1, 0.4]])

@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 import warnings
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from hypothesis import strategies as st
 
 from koopmpc import Chain, Dataset, Delays, KoopmpcError, Monomials, NumericalWarning, Polynomial, fit_hdmd
 from koopmpc.distributed import fit_hdmd_distributed
-from koopmpc.parallel import DaskExecutor, Executor, ProcessExecutor, SequentialExecutor, get_executor
+from koopmpc.parallel import DaskExecutor, Executor, ProcessExecutor, SequentialExecutor, get_executor, run_tasks
 
 distributed = pytest.importorskip("distributed")
 da = pytest.importorskip("dask.array")
@@ -43,6 +44,20 @@ def fail_on_three(item: int) -> int:
     if item == 3:
         raise KoopmpcError(f"item {item} is bad")
     return item
+
+
+@dataclass(frozen=True)
+class SquareTask:
+    """A study-style task: everything in its fields, ``run()`` gives the result (after ``delay_s``)."""
+
+    x: int
+    delay_s: float = 0.0
+
+    def run(self) -> int:
+        time.sleep(self.delay_s)
+        if self.x < 0:
+            raise KoopmpcError(f"task {self.x} is bad")
+        return self.x * self.x
 
 
 # ---------------------------------------------------------------------- fixtures
@@ -131,6 +146,16 @@ def test_map_reraises_the_workers_exception(executors, kind):
 def test_process_executor_rejects_unpicklable_functions(process_executor):
     with pytest.raises(KoopmpcError, match="top level of an importable module"):
         process_executor.map(lambda x: x, [1])
+
+
+@pytest.mark.parametrize("kind", [None, "sequential", "process", "dask"])
+def test_run_tasks_returns_every_run_in_task_order(executors, kind):
+    tasks = [SquareTask(i, 0.12 if i == 0 else 0.0) for i in range(5)]  # the first task finishes last
+    executor = None if kind is None else executors[kind]
+    assert run_tasks(tasks, executor, desc="squares") == [0, 1, 4, 9, 16]
+    assert run_tasks([], executor) == []
+    with pytest.raises(KoopmpcError, match="task -1 is bad"):
+        run_tasks([SquareTask(2), SquareTask(-1)], executor)
 
 
 def test_map_of_nothing_is_empty(executors):

@@ -22,7 +22,9 @@ from hypothesis import strategies as st
 from koopmpc.control import InputMap
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
+from koopmpc.experiments.context import StudyContext
 from koopmpc.experiments.poses import (
+    DEFAULT_R_PER_DUTY2,
     VARIANTS,
     PoseRun,
     TargetPose,
@@ -392,18 +394,16 @@ def _linear_study_context(tmp_path: Path):
     out = tmp_path / "out"
     out.mkdir()
     config = SimpleNamespace(mode_counts=(4,), control_seconds=6.0, seed=0, quick_mode=True, marker_noise_mm=0.1)
-    ctx = SimpleNamespace(config=config, data={"verify": verify, "train": train}, models=models, out=out,
-                          executor=None, shared={"arm_factory": factory}, figures={})
-    ctx.figure = lambda key, path: ctx.figures.setdefault(key, str(Path(path).relative_to(out)))
-    return ctx
+    ctx = StudyContext(config=config, data={"verify": verify, "train": train}, models=models, out=out)
+    return ctx, factory
 
 
 def test_run_pose_study_on_an_exact_linear_plant(tmp_path):
-    ctx = _linear_study_context(tmp_path)
-    result = run_pose_study(ctx)
-    assert result["bounds_violations"] == 0
-    assert set(result["poses"]) == {"static", "transient"}
-    for entry in result["poses"].values():
+    ctx, factory = _linear_study_context(tmp_path)
+    result, handoff = run_pose_study(ctx, arm=factory)
+    assert result.bounds_violations == 0
+    assert set(result.poses) == {"static", "transient"}
+    for entry in result.poses.values():
         assert set(entry["open_loop_lqr"]) == {"full", "4"}
         assert entry["open_loop_lqr"]["full"] >= 0.0
         assert entry["start_error_mm"] > 0.0
@@ -412,11 +412,12 @@ def test_run_pose_study_on_an_exact_linear_plant(tmp_path):
               "lqr_pose_transient.png"):
         assert (ctx.out / f).is_file(), f
     assert set(ctx.figures) >= {"staticLQRpose", "transientLQRpose", "3dHardPose", "introFig"}
-    report = result["report"]
+    report = result.report
     assert "Open-loop LQR" in report and "% of start" in report and "paper" in report.lower()
-    assert set(ctx.shared["poses"]) == {"static", "transient"}
-    assert ctx.shared["lqr_plans"]["static"]["full"].shape == (180, 3)
-    assert isinstance(ctx.shared["pose_runs"]["transient"]["4"], PoseRun)
+    assert set(handoff.poses) == {"static", "transient"} and handoff.arm is factory
+    assert handoff.plans["static"]["full"].shape == (180, 3)
+    assert isinstance(handoff.runs["transient"]["4"], PoseRun)
+    assert handoff.lqr.R_per_duty2 == DEFAULT_R_PER_DUTY2 and handoff.lqr.clip == "deploy"
 
 
 def test_plot_functions_write_pngs(tmp_path):

@@ -223,42 +223,32 @@ def test_bad_method_arguments_raise(delay_system):
         reduce(model, 3, data, steady_state=True)
 
 
-class _Ctx:
-    """The parts of the reproduction context the trade-off step reads."""
-
-    def __init__(self, out, shared):
-        from types import SimpleNamespace
-
-        self.out, self.shared, self.summary, self.figures = out, shared, {}, {}
-        self.config = SimpleNamespace(mode_counts=(16, 7))
-
-    def figure(self, key, path):
-        self.figures[key] = path.name
-        return path.name
-
-
 def test_tradeoff_step_with_and_without_the_closed_loop(tmp_path):
+    from types import SimpleNamespace
+
+    from koopmpc.experiments.context import ReducedModels, StudyContext
     from koopmpc.experiments.reduction_study import run_tradeoff
 
-    shared = {"reduction": {"one_step_rmse_mm": {"full": 0.2, "16": 17.0, "7": 17.0, "balanced16": 0.6,
-                                                 "balanced7": 1.7},
-                            "n_lift": {"full": 495, "16": 16, "7": 7, "balanced16": 16, "balanced7": 7}}}
-    without = run_tradeoff(_Ctx(tmp_path, shared))  # a run with the closed loop off
-    rows = {r["key"]: r for r in without["summary"]}
+    ctx = StudyContext(config=SimpleNamespace(mode_counts=(16, 7)), out=tmp_path)
+    one_step = {"full": 0.2, "16": 17.0, "7": 17.0, "balanced16": 0.6, "balanced7": 1.7}
+    reduction = ReducedModels(models={}, control_models={}, one_step_rmse_mm=one_step,
+                              n_lift={"full": 495, "16": 16, "7": 7, "balanced16": 16, "balanced7": 7})
+    without = run_tradeoff(ctx, reduction)  # a run with the closed loop off
+    rows = {r["key"]: r for r in without.summary["reduction_tradeoff"]}
     assert (tmp_path / "reduction_tradeoff.png").is_file()
     assert rows["balanced16"]["one_step_mm"] == 0.6 and rows["16"]["method"] == "modes (paper)"
     assert all(r["closed_loop_mm"] is None for r in rows.values())
-    assert "closed loop did not run" in without["report"]
-    assert "not reproduced" in without["report"] and "**reproduced**" in without["report"]
-    shared["closed_loop_by_model"] = {
+    assert "closed loop did not run" in without.report
+    assert "not reproduced" in without.report and "**reproduced**" in without.report
+    closed_loop_by_model = {
         "full": {"n_lift": 495, "steady_state_mm": {"static": 1.0, "transient": 3.0}, "rms_mm": 4.0,
                  "step_us": 800.0},
         "balanced16": {"n_lift": 16, "steady_state_mm": 0.5, "rms_mm": 4.5, "step_us": 300.0}}
-    with_cl = run_tradeoff(_Ctx(tmp_path, shared))
-    rows = {r["key"]: r for r in with_cl["summary"]}
+    with_cl = run_tradeoff(ctx, reduction, closed_loop_by_model)
+    rows = {r["key"]: r for r in with_cl.summary["reduction_tradeoff"]}
     assert rows["full"]["closed_loop_mm"] == 2.0  # the mean over the poses
     assert rows["balanced16"]["step_us"] == 300.0 and rows["7"]["closed_loop_mm"] is None
-    assert "closed loop did not run" not in with_cl["report"]
+    assert "closed loop did not run" not in with_cl.report
 
 
 def test_pod_with_steady_states_keeps_the_steady_state_gain():

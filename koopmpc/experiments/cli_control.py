@@ -11,26 +11,25 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from koopmpc._json import to_jsonable
 from koopmpc.data import Dataset
+from koopmpc.datasets import settled_pose
 from koopmpc.errors import KoopmpcError
+from koopmpc.experiments.closed_loop import ClosedLoopRun, arm_controller, run_pose_controller
+from koopmpc.experiments.lqr_poses import PoseRun, run_lqr_pose
 from koopmpc.files import write_json_atomic
 from koopmpc.model import KoopmanModel
-
-if TYPE_CHECKING:
-    from koopmpc.experiments.closed_loop import ClosedLoopRun
-    from koopmpc.experiments.lqr_poses import PoseRun
+from koopmpc.plants import ArmSpec, HelicalArm
+from koopmpc.plotting.control import plot_control_run
+from koopmpc.spectral import reduce
 
 
 def target_pose(u: Any, *, seed: int = 0, settle_s: float = 10.0) -> np.ndarray:
     """Marker vector (45,) in mm of the noise-free arm settled under inlet command ``u`` (3,)."""
-    from koopmpc.datasets import settled_pose
-    from koopmpc.plants import HelicalArm
-
     u = np.asarray(u, dtype=float)
     if u.shape != (3,) or not np.all((u >= 0.3) & (u <= 0.85)):
         raise KoopmpcError(f"target-u must be three duty cycles in [0.3, 0.85], got {u.tolist()}")
@@ -39,28 +38,21 @@ def target_pose(u: Any, *, seed: int = 0, settle_s: float = 10.0) -> np.ndarray:
 
 def run_control_command(args: argparse.Namespace) -> int:
     """Run the ``control`` subcommand (see :func:`koopmpc.cli.build_parser`)."""
-    from koopmpc.plotting.control import plot_control_run
-
     model = KoopmanModel.load(args.model)
     if args.modes is not None:
         if args.data is None:
             raise KoopmpcError("--modes needs --data (the training data that weighs the modes' power)")
-        from koopmpc.spectral import reduce
-
         model = reduce(model, args.modes, Dataset.load(args.data))
     y_ref = target_pose(args.target_u, seed=args.seed)
     args.out.mkdir(parents=True, exist_ok=True)
     run: PoseRun | ClosedLoopRun
     if args.controller == "lqr":
-        from koopmpc.experiments.poses import ArmFactory, run_lqr_pose
-
-        run = run_lqr_pose(model, ArmFactory(seed=args.seed, marker_noise_mm=0.1), y_ref, seconds=args.seconds)
+        run = run_lqr_pose(model, ArmSpec(seed=args.seed, marker_noise_mm=0.1, dropout=0.0), y_ref,
+                           seconds=args.seconds)
         summary = {"controller": "open-loop LQR", "steady_state_error_mm": run.steady_state_error_mm,
                    "start_error_mm": run.start_error_mm, "clipped_steps": run.n_clipped,
                    "bound_violations": run.bound_violations}
     else:
-        from koopmpc.experiments.closed_loop import ArmSpec, arm_controller, run_pose_controller
-
         if args.data is None:
             raise KoopmpcError("--controller mpc needs --data (a recording the model was not fitted on, for the "
                                "filter's noise)")

@@ -5,9 +5,9 @@ model gets wrong. Here the same lifted models run in closed loop on noisy marker
 readings, through the library's :class:`~koopmpc.control.KoopmanController`:
 
 * :func:`arm_controller`: the controller with the library's defaults and the valves' play.
-* :class:`ArmSpec` and :class:`Push`: picklable descriptions of the arm (nominal or mismatched,
-  imperfections switched off, marker noise and dropout, an optional push on the tip) so that
-  runs can go to worker processes.
+* the arm is described by a :class:`~koopmpc.plants.ArmSpec` (nominal or mismatched,
+  imperfections switched off, marker noise and dropout, an optional :class:`~koopmpc.plants.Push`
+  on the tip), picklable so that runs can go to worker processes.
 * :func:`run_pose_controller`, :func:`run_open_loop_lqr`, :func:`replay_open_loop`,
   :func:`run_tracking_open_loop`: one experiment each, returning a :class:`ClosedLoopRun` with
   its error metrics and per-sample timing; :func:`rotating_trajectory` a moving target.
@@ -19,15 +19,15 @@ Why these settings: ``docs/closed_loop.md``.
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
 from koopmpc._validation import as_array, positive_float, positive_int
+from koopmpc.control.controller import DEFAULT_MARKER_NOISE_MM, KoopmanController
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.lqr import LQR
 from koopmpc.data import Dataset
@@ -43,14 +43,13 @@ from koopmpc.experiments.lqr_poses import (
     run_lqr_pose,
 )
 from koopmpc.loop import LoopResult, run_controller, run_open_loop
+from koopmpc.plants.helical_arm import HelicalArm
+from koopmpc.plants.parameters import ArmParameters
 
 __all__ = [
     "ARM_VALVE_PLAY",
-    "ArmSpec",
     "ClosedLoopRun",
     "NoiseModel",
-    "Push",
-    "PushedArm",
     "arm_controller",
     "noise_model",
     "replay_open_loop",
@@ -58,14 +57,11 @@ __all__ = [
     "run_open_loop_lqr",
     "run_pose_controller",
     "run_tracking_open_loop",
-    "side_load",
 ]
 
 #: The valves' play (half-width, duty): a property of the hardware that a lab measures once
 #: (docs/plant.md), given to every model's controller alike.
 ARM_VALVE_PLAY = 0.04
-#: Fraction of marker readings lost in the closed-loop trials.
-DEFAULT_DROPOUT = 0.1
 
 
 # ============================================================================ controllers
@@ -89,8 +85,6 @@ def arm_controller(model: Any, noise: NoiseModel | Dataset, *, rest_output: Any 
     -------
     KoopmanController
     """
-    from koopmpc.control.controller import DEFAULT_MARKER_NOISE_MM, KoopmanController
-
     if isinstance(noise, Dataset):
         noise = noise_model(model, noise)
     options.setdefault("valve_play", ARM_VALVE_PLAY)
@@ -104,128 +98,6 @@ def arm_controller(model: Any, noise: NoiseModel | Dataset, *, rest_output: Any 
 
 
 
-# ============================================================================ the arm
-@dataclass(frozen=True)
-class Push:
-    """A force on the arm's tip during part of a run.
-
-    Attributes
-    ----------
-    force_N : tuple of float
-        World-frame force (N) on the last segment, e.g. ``(0.1, 0, 0)`` sideways.
-    start_s : float
-        When it starts (s after the plant's reset).
-    duration_s : float
-        How long it lasts (``inf``: to the end).
-    """
-
-    force_N: tuple[float, float, float] = (0.1, 0.0, 0.0)
-    start_s: float = 10.0
-    duration_s: float = math.inf
-
-    def active(self, t_s: float) -> bool:
-        """Whether the push acts at time ``t_s``."""
-        return self.start_s <= t_s < self.start_s + self.duration_s
-
-
-class PushedArm:
-    """A :class:`~koopmpc.plants.HelicalArm` whose tip is pushed by a :class:`Push`.
-
-    Forwards every attribute of the arm; :meth:`step` sets MuJoCo's applied force on the last
-    segment (world frame, at the body's origin) for the sample.
-    """
-
-    def __init__(self, arm: Any, push: Push) -> None:
-        import mujoco
-
-        from koopmpc.plants.parameters import N_SEGMENTS
-
-        self._arm = arm
-        self.push = push
-        self._body = mujoco.mj_name2id(arm.model, mujoco.mjtObj.mjOBJ_BODY, f"seg{N_SEGMENTS - 1}")
-        if self._body < 0:
-            raise KoopmpcError(f"the arm has no body 'seg{N_SEGMENTS - 1}' to push")
-        self._k = 0
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._arm, name)
-
-    def reset(self, *args: Any, **kwargs: Any) -> np.ndarray:
-        """Reset the arm and the push's clock."""
-        self._k = 0
-        self._arm.data.xfrc_applied[self._body] = 0.0
-        return self._arm.reset(*args, **kwargs)
-
-    def step(self, u: Any) -> np.ndarray:
-        """Hold ``u`` for one sample, the push applied while it is active."""
-        on = self.push.active(self._k * self._arm.dt)
-        self._arm.data.xfrc_applied[self._body, :3] = np.asarray(self.push.force_N, dtype=float) if on else 0.0
-        self._k += 1
-        return self._arm.step(u)
-
-
-@dataclass(frozen=True)
-class ArmSpec:
-    """Picklable recipe of a simulated arm: calling it returns a fresh plant.
-
-    Attributes
-    ----------
-    seed : int
-    marker_noise_mm : float
-    dropout : float
-        Probability that a marker is lost in a sample.
-    tip_mass_kg, muscle_gain_factor : float, optional
-        Physical changes from the nominal :class:`~koopmpc.plants.ArmParameters` (the
-        mismatched arm: 0.05 kg instead of 0.04, muscles at 0.85 of their strength).
-    push : Push, optional
-    overrides : tuple of (name, value)
-        Further :class:`~koopmpc.plants.ArmParameters` changes (e.g. ``(("valve_play", 0.0),)``:
-        an imperfection switched off).
-    """
-
-    seed: int = 0
-    marker_noise_mm: float = 0.1
-    dropout: float = DEFAULT_DROPOUT
-    tip_mass_kg: float | None = None
-    muscle_gain_factor: float | None = None
-    push: Push | None = None
-    overrides: tuple[tuple[str, float], ...] = ()
-
-    @classmethod
-    def mismatched(cls, seed: int = 0, **kwargs: Any) -> ArmSpec:
-        """The arm with a 50 g tip mass and muscles 15% weaker than in training."""
-        from koopmpc.plants.parameters import ArmParameters
-
-        ref = ArmParameters.mismatched()
-        return cls(seed=seed, tip_mass_kg=ref.tip_mass_kg, muscle_gain_factor=ref.muscle_gain_factor, **kwargs)
-
-    @property
-    def is_mismatched(self) -> bool:
-        """Whether the physics differ from the nominal arm."""
-        return self.tip_mass_kg is not None or self.muscle_gain_factor is not None
-
-    @property
-    def label(self) -> str:
-        """``"nominal"`` or ``"mismatched"`` (``"+push"`` with a push)."""
-        return ("mismatched" if self.is_mismatched else "nominal") + ("+push" if self.push else "")
-
-    def parameters(self) -> Any:
-        """The :class:`~koopmpc.plants.ArmParameters` of this arm."""
-        from koopmpc.plants.parameters import ArmParameters
-
-        changes: dict[str, Any] = {k: v for k, v in (("tip_mass_kg", self.tip_mass_kg),
-                                     ("muscle_gain_factor", self.muscle_gain_factor)) if v is not None}
-        changes.update(dict(self.overrides))
-        return ArmParameters(**changes)
-
-    def __call__(self) -> Any:
-        from koopmpc.plants.helical_arm import HelicalArm
-
-        arm = HelicalArm(seed=self.seed, marker_noise_mm=self.marker_noise_mm, dropout=self.dropout,
-                         params=self.parameters())
-        return arm if self.push is None else PushedArm(arm, self.push)
-
-
 # ============================================================================ runs
 @dataclass
 class ClosedLoopRun:
@@ -236,7 +108,7 @@ class ClosedLoopRun:
     name : str
         What ran (``"closed_loop_mpc"``, ``"open_loop_lqr"``, an ablation's name, ...).
     pose, arm, model : str
-        Target name, :attr:`ArmSpec.label`, model label (``"full"``, ``"35"``, ...).
+        Target name, :attr:`koopmpc.plants.ArmSpec.label`, model label (``"full"``, ``"35"``, ...).
     n_lift : int
     t : numpy.ndarray of shape (T + 1,)
         Time (s); 0 at the first command after the rest hold.
@@ -346,7 +218,7 @@ def run_pose_controller(
     ----------
     controller : KoopmanController
     arm : callable
-        Returns a fresh plant (e.g. an :class:`ArmSpec`).
+        Returns a fresh plant (e.g. a :class:`~koopmpc.plants.ArmSpec`).
     pose : TargetPose or array_like of shape (p,) or (T + 1, p)
         Target (mm): constant, or one row per sample.
     seconds : float
@@ -469,7 +341,7 @@ def run_open_loop_lqr(
     ----------
     model : KoopmanModel
     arm : callable
-        Returns a fresh plant (deterministic for its seed), e.g. :class:`ArmSpec`.
+        Returns a fresh plant (deterministic for its seed), e.g. :class:`~koopmpc.plants.ArmSpec`.
     pose : TargetPose or array_like of shape (p,)
     seconds : float
     R : float, optional
@@ -535,9 +407,6 @@ def rotating_trajectory(
     u_ff : numpy.ndarray of shape (T, 3)
         The activation that produced it (a feed-forward to compare with).
     """
-    from koopmpc.plants.helical_arm import HelicalArm
-    from koopmpc.plants.parameters import ArmParameters
-
     seconds = positive_float(seconds, "seconds")
     period_s = positive_float(period_s, "period_s")
     if not (0.3 <= center - amplitude and center + amplitude <= 0.85):
@@ -614,15 +483,3 @@ def run_tracking_open_loop(
                            name=name, model_label=model_label, n_lift=int(np.asarray(model.A).shape[0]))
     run.pose = "trajectory"
     return run
-
-
-
-def side_load(rest_y: np.ndarray, target_y: np.ndarray, magnitude_N: float = 0.1) -> tuple[float, float, float]:
-    """A horizontal force (N) on the tip at right angles to its displacement from rest to the target."""
-    d = (np.asarray(target_y, dtype=float) - np.asarray(rest_y, dtype=float))[-3:]
-    side = np.array([-d[1], d[0], 0.0])
-    norm = float(np.linalg.norm(side))
-    side = np.array([1.0, 0.0, 0.0]) if norm < 1e-9 else side / norm
-    force = tuple(float(v) for v in positive_float(magnitude_N, "magnitude_N") * side)
-    return cast(tuple[float, float, float], force)  # (side has 3 entries)
-

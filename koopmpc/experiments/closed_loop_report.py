@@ -9,9 +9,21 @@ from typing import Any
 
 import numpy as np
 
+from koopmpc.control.controller import (
+    DEFAULT_DISTURBANCE_NOISE_MM2,
+    DEFAULT_HORIZON,
+    DEFAULT_Q_PER_MM2,
+    DEFAULT_R_PER_DUTY2,
+    DEFAULT_S_PER_DUTY2,
+)
 from koopmpc.control.input_map import InputMap
 from koopmpc.experiments.closed_loop import ClosedLoopRun
+from koopmpc.experiments.context import ClosedLoopByModel, StudyContext, StudySection
 from koopmpc.experiments.poses import STEADY_WINDOW_S, model_label, write_rows_csv
+from koopmpc.files import write_json_atomic
+from koopmpc.plotting._common import pyplot, save_figure
+from koopmpc.plotting.animation import animate_runs
+from koopmpc.plotting.control import plot_control_run, plot_error_curves
 
 #: The targets of the closed loop (mm, ms) the report checks.
 TARGET_STEADY_STATE_MM = 1.0
@@ -149,12 +161,10 @@ def _push_summary(runs: Sequence[ClosedLoopRun], start_s: float, force_N: Sequen
     return out
 
 
-def _figures(ctx: Any, out: Path, poses: Mapping[str, Any], keys: Sequence[str], runs: Sequence[ClosedLoopRun],
-             tracking: Mapping[str, Any], push_runs: Sequence[ClosedLoopRun], push_start: float,
-             quick: bool) -> dict[str, str]:
+def _figures(ctx: StudyContext, out: Path, poses: Mapping[str, Any], keys: Sequence[str],
+             runs: Sequence[ClosedLoopRun], tracking: Mapping[str, Any], push_runs: Sequence[ClosedLoopRun],
+             push_start: float, quick: bool) -> dict[str, str]:
     """Error vs time (open vs closed loop), inputs with bounds + 3-D snapshots, tracking, side load."""
-    from koopmpc.plotting.control import plot_control_run, plot_error_curves
-
     figures: dict[str, str] = {}
     styles = {"open loop, nominal": {"color": "tab:blue", "ls": "--"},
               "open loop, mismatched": {"color": "tab:red", "ls": "--"},
@@ -206,8 +216,6 @@ def _figures(ctx: Any, out: Path, poses: Mapping[str, Any], keys: Sequence[str],
 
 def _plot_tip_paths(tracking: Mapping[str, Any], path: Path) -> Path:
     """Tip paths seen from below (x-y plane): target, closed loops, feed-forward and the best open-loop LQR."""
-    from koopmpc.plotting._common import pyplot, save_figure
-
     plt = pyplot()
     traj = tracking["trajectory"]
     runs = list(tracking["runs"])
@@ -233,20 +241,18 @@ def _plot_tip_paths(tracking: Mapping[str, Any], path: Path) -> Path:
 
 
 def summarize_and_report(
-    ctx: Any, out: Path, poses: Mapping[str, Any], keys: Sequence[str], main_runs: Sequence[ClosedLoopRun],
+    ctx: StudyContext, out: Path, poses: Mapping[str, Any], keys: Sequence[str], main_runs: Sequence[ClosedLoopRun],
     ablation_runs: Mapping[str, Sequence[ClosedLoopRun]], bound_runs: Mapping[str, Sequence[ClosedLoopRun]],
     tracking: Mapping[str, Any], push_runs: Sequence[ClosedLoopRun], push_start: float, load: Sequence[float],
     floor_rows: Sequence[Mapping[str, Any]], settings: dict[str, Any], quick: bool,
-) -> dict[str, Any]:
-    """Tables, files, figures and the report section of the study; fills ``ctx.shared["closed_loop_by_model"]``."""
-    from koopmpc.files import write_json_atomic
+) -> tuple[StudySection, ClosedLoopByModel]:
+    """Tables, files, figures and the report section of the study; the closed loop per model for the trade-off."""
 
     summary_poses = _pose_summary(poses, keys, main_runs)
     all_runs = (list(main_runs) + [r for o in ablation_runs.values() for r in o]
                 + [r for o in bound_runs.values() for r in o] + list(tracking["runs"]) + list(push_runs))
     violations = int(sum(r.bound_violations for r in all_runs))
     by_model = _by_model(keys, main_runs)
-    ctx.shared["closed_loop_by_model"] = by_model
     ablation = {name: _cells(runs, poses) for name, runs in ablation_runs.items()}
     bounds = {name: _cells(runs, poses) for name, runs in bound_runs.items()}
     track_summary = _tracking_summary(tracking)
@@ -266,16 +272,16 @@ def summarize_and_report(
         "figures": figures})
     report = _report(poses, keys, summary_poses, targets, ablation, bounds, floor_rows, track_summary,
                      push_summary, by_model, settings, figures, quick)
-    return {"poses": summary_poses, "bounds_violations": violations, "report": report,
-            "extra": {"tracking": track_summary, "disturbance": push_summary,
-                      "tuning": {"settings": settings, "ablation": ablation, "bounds": bounds,
-                                 "floors": list(floor_rows), "by_model": by_model, "targets": targets}}}
+    section = StudySection(report=report, poses=summary_poses, bounds_violations=violations, summary={
+        "tracking": track_summary, "disturbance": push_summary,
+        "tuning": {"settings": settings, "ablation": ablation, "bounds": bounds, "floors": list(floor_rows),
+                   "by_model": by_model, "targets": targets}})
+    return section, by_model
 
 
-def _animations(ctx: Any, out: Path, runs: Sequence[ClosedLoopRun], tracking: Mapping[str, Any]) -> dict[str, str]:
+def _animations(ctx: StudyContext, out: Path, runs: Sequence[ClosedLoopRun],
+                tracking: Mapping[str, Any]) -> dict[str, str]:
     """GIFs: open-loop LQR beside the closed loop reaching the static pose (mismatched arm); the moving target."""
-    from koopmpc.plotting.animation import animate_runs
-
     figs: dict[str, str] = {}
     ol = _pick(runs, "open_loop_lqr", "mismatched", "static", "full")
     cl = _pick(runs, "closed_loop_mpc", "mismatched", "static", "full")
@@ -316,14 +322,6 @@ def _report(
     tracking: Mapping[str, Any], push: Mapping[str, Any], by_model: Mapping[str, Any], settings: Mapping[str, Any],
     figures: Mapping[str, str], quick: bool,
 ) -> str:
-    from koopmpc.control.controller import (
-        DEFAULT_DISTURBANCE_NOISE_MM2,
-        DEFAULT_HORIZON,
-        DEFAULT_Q_PER_MM2,
-        DEFAULT_R_PER_DUTY2,
-        DEFAULT_S_PER_DUTY2,
-    )
-
     n_lift = {k: v["n_lift"] for k, v in by_model.items()}
     lines = [
         "## 6. Closed loop: KoopmanController (lifted Kalman filter + MPC) (beyond the paper)\n",

@@ -13,36 +13,40 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.optimize import minimize
 
-from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.datasets import settled_pose
+from koopmpc.errors import NumericalWarning
 from koopmpc.estimation.noise import NoiseModel, noise_model
 from koopmpc.experiments.closed_loop import (
     ARM_VALVE_PLAY,
-    DEFAULT_DROPOUT,
-    ArmSpec,
     ClosedLoopRun,
-    Push,
     arm_controller,
     replay_open_loop,
     rotating_trajectory,
     run_open_loop_lqr,
     run_pose_controller,
     run_tracking_open_loop,
-    side_load,
 )
+from koopmpc.experiments.closed_loop_report import summarize_and_report
+from koopmpc.experiments.context import ClosedLoopByModel, OpenLoopPoses, StudyContext, StudySection
+from koopmpc.experiments.lqr_poses import DEFAULT_R_PER_DUTY2, make_lqr, pose_error_mm
+from koopmpc.experiments.model_keys import reduced_model_keys
+from koopmpc.experiments.pose_selection import choose_poses
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays
+from koopmpc.parallel import Task, run_tasks
+from koopmpc.plants.arm_spec import DEFAULT_DROPOUT, ArmSpec, Push, side_load
+from koopmpc.plants.helical_arm import HelicalArm
 
 __all__ = ["run_closed_loop_study"]
 
-#: Offset from the reproduction seed to the seed of the experiments' arm (the pose study's).
-ARM_SEED_OFFSET = 101
 #: Command weights (per duty^2) at which the open loop is also run, besides the pose study's.
 OPEN_LOOP_R_SENSITIVITY = (1e3, 1e5)
 #: A constant side load on the tip (N): a quarter of the tip's weight.
@@ -87,6 +91,10 @@ class _PoseTask:
     extra_R: tuple[float, ...] = ()
     light: bool = False
 
+    def run(self) -> list[ClosedLoopRun]:
+        """Run the task (in a worker process)."""
+        return _run_pose_task(self)
+
 
 def _light(run: ClosedLoopRun) -> ClosedLoopRun:
     """Drop the marker arrays (ablation runs only report numbers)."""
@@ -107,8 +115,6 @@ def _arms_for(case: _Case, arms: Sequence[ArmSpec]) -> list[ArmSpec]:
 
 def _run_pose_task(task: _PoseTask) -> list[ClosedLoopRun]:
     """Every (arm, pose) of one case with one controller (worker function)."""
-    from koopmpc.experiments.poses import make_lqr
-
     case, model = task.case, task.model
     ctrl = arm_controller(model, task.noise, rest_output=task.rest_y, **dict(case.options))
     runs = []
@@ -154,10 +160,12 @@ class _TrackingTask:
     lqr_R: float
     extra_R: tuple[float, ...] = ()
 
+    def run(self) -> dict[str, Any]:
+        """Run the task (in a worker process)."""
+        return _run_tracking_task(self)
+
 
 def _run_tracking_task(task: _TrackingTask) -> dict[str, Any]:
-    from koopmpc.experiments.poses import pose_error_mm
-
     traj, u_ff = rotating_trajectory(task.seconds, period_s=task.period_s)
     seconds = (traj.shape[0] - 1) / 30.0
     runs: list[ClosedLoopRun] = []
@@ -194,6 +202,10 @@ class _PushTask:
     plan: np.ndarray | None
     lqr_R: float
 
+    def run(self) -> list[ClosedLoopRun]:
+        """Run the task (in a worker process)."""
+        return _run_push_task(self)
+
 
 def _run_push_task(task: _PushTask) -> list[ClosedLoopRun]:
     model = task.model
@@ -219,14 +231,12 @@ class _FloorTask:
     arm: ArmSpec
     max_evaluations: int = 60
 
+    def run(self) -> dict[str, Any]:
+        """Run the task (in a worker process)."""
+        return _run_floor_task(self)
+
 
 def _run_floor_task(task: _FloorTask) -> dict[str, Any]:
-    from scipy.optimize import minimize
-
-    from koopmpc.datasets import settled_pose
-    from koopmpc.experiments.poses import pose_error_mm
-    from koopmpc.plants.helical_arm import HelicalArm
-
     params = task.arm.parameters().replace(valve_play=0.0, supply_std_kpa=0.0, creep=0.0)
 
     def error(u: np.ndarray) -> float:
@@ -240,17 +250,6 @@ def _run_floor_task(task: _FloorTask) -> dict[str, Any]:
                    options={"xatol": 1e-4, "fatol": 1e-3, "maxfev": task.max_evaluations})
     return {"pose": task.pose.name, "arm": task.arm.label, "floor_mm": float(res.fun),
             "u": [float(v) for v in np.clip(res.x, 0.3, 0.85)]}
-
-
-def _run_any(task: Any) -> Any:
-    """Dispatch for the executor (one top-level function for every kind of task)."""
-    dispatch: tuple[tuple[type, Callable[[Any], Any]], ...] = (
-        (_PoseTask, _run_pose_task), (_TrackingTask, _run_tracking_task), (_PushTask, _run_push_task),
-        (_FloorTask, _run_floor_task))
-    for kind, fn in dispatch:
-        if isinstance(task, kind):
-            return fn(task)
-    raise KoopmpcError(f"unknown task {type(task).__name__}")
 
 
 def _ablation_cases() -> list[_Case]:
@@ -279,83 +278,59 @@ def _bound_cases() -> list[_Case]:
     ]
 
 
-@dataclass
-class StudyContext:
-    """The parts of :mod:`koopmpc.reproduce`'s context the study uses (for running it on its own).
-
-    Attributes
-    ----------
-    config : ReproduceConfig
-    out : Path
-    executor : Executor or None
-    data : dict of str to Dataset
-        ``"verify"`` (and ``"train"``).
-    models : dict of str to KoopmanModel
-        ``"full"`` and the reduced models.
-    shared : dict
-        Filled by earlier steps (``"poses"``, ``"lqr_plans"``, ``"lqr_settings"``).
-    figures : dict of str to str
-    """
-
-    config: Any
-    out: Path
-    executor: Any = None
-    data: dict[str, Any] = field(default_factory=dict)
-    models: dict[str, Any] = field(default_factory=dict)
-    shared: dict[str, Any] = field(default_factory=dict)
-    figures: dict[str, str] = field(default_factory=dict)
-
-    def figure(self, key: str, path: Path) -> str:
-        """Register a figure; returns its path relative to :attr:`out`."""
-        rel = str(Path(path).relative_to(self.out))
-        self.figures[key] = rel
-        return rel
-
-
 def _seeded_arms(nominal: ArmSpec, mismatched: ArmSpec, seeds: Sequence[int]) -> tuple[ArmSpec, ...]:
     return tuple(spec for s in seeds for spec in (dataclasses.replace(nominal, seed=s),
                                                    dataclasses.replace(mismatched, seed=s)))
 
 
-def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
+def run_closed_loop_study(
+    ctx: StudyContext, open_loop: OpenLoopPoses | None = None
+) -> tuple[StudySection, ClosedLoopByModel]:
     """Step 6 of :mod:`koopmpc.reproduce`: the :class:`~koopmpc.control.KoopmanController` on the simulated arm.
 
     Uses ``ctx.config`` (``seed``, ``control_seconds``, ``quick_mode``, ``marker_noise_mm``),
-    ``ctx.data["verify"]`` (the controller's noise model), every model of ``ctx.models`` (the
-    same controller defaults for all), ``ctx.shared`` from the open-loop pose study (``"poses"``,
-    ``"lqr_plans"``, ``"lqr_settings"``; computed here when missing), ``ctx.out``, ``ctx.figure``
-    and ``ctx.executor``. Leaves ``ctx.shared["closed_loop_by_model"]`` = ``{key: {"n_lift",
-    "steady_state_mm", "rms_mm", "step_us"}}`` (means over poses and arms; median cost per sample).
+    ``ctx.data["verify"]`` (the controller's noise model) and ``["train"]``, every model of
+    ``ctx.models`` (the same controller defaults for all), ``ctx.out``, ``ctx.figure`` and
+    ``ctx.executor``.
+
+    Parameters
+    ----------
+    ctx : StudyContext
+    open_loop : OpenLoopPoses, optional
+        From the open-loop pose study: its poses, command weight and plans are replayed on the
+        same arms; without it the poses are chosen here and the plans computed.
 
     Quick mode: the full model only, short runs, no ablation, no bounds table, no animation.
 
     Returns
     -------
-    dict
-        ``{"poses": ..., "bounds_violations": int, "report": markdown, "extra": {...}}``.
+    StudySection
+        ``poses`` (closed and open loop per pose), the bound violations, the report section,
+        ``summary`` (``"tracking"``, ``"disturbance"``, ``"tuning"``).
+    ClosedLoopByModel
+        ``{key: {"n_lift", "steady_state_mm", "rms_mm", "step_us", ...}}`` (means over poses and
+        arms; median cost per sample), for the trade-off.
     """
-    from koopmpc.experiments.closed_loop_report import summarize_and_report
-    from koopmpc.experiments.poses import DEFAULT_R_PER_DUTY2 as LQR_R
-    from koopmpc.experiments.poses import choose_poses, reduced_model_keys
-
     t_start = time.perf_counter()
     c = ctx.config
-    quick = bool(getattr(c, "quick_mode", False))
+    quick = bool(c.quick_mode)
     out = Path(ctx.out)
     out.mkdir(parents=True, exist_ok=True)
     seconds = float(c.control_seconds)
-    noise_mm = float(getattr(c, "marker_noise_mm", 0.1))
-    arm_seed = int(c.seed) + ARM_SEED_OFFSET
+    noise_mm = float(c.marker_noise_mm)
+    arm_seed = ctx.arm_seed
     nominal = ArmSpec(seed=arm_seed, marker_noise_mm=noise_mm)
     mismatched = ArmSpec.mismatched(seed=arm_seed, marker_noise_mm=noise_mm)
     rest_probe = nominal()
     rest_probe.reset()
     rest_y = np.asarray(rest_probe.markers_mm, dtype=float)
 
-    poses = ctx.shared.get("poses") or choose_poses(ctx.data["verify"], seed=int(c.seed), rest_y=rest_y)
-    lqr_R = float((ctx.shared.get("lqr_settings") or {}).get("R", LQR_R))
-    plans_all = ctx.shared.get("lqr_plans") or {}
-    keys = reduced_model_keys(ctx.models, getattr(c, "mode_counts", ()))
+    if open_loop is not None:
+        poses, lqr_R, plans_all = open_loop.poses, float(open_loop.lqr.R_per_duty2), open_loop.plans
+    else:
+        poses = choose_poses(ctx.data["verify"], seed=int(c.seed), rest_y=rest_y)
+        lqr_R, plans_all = DEFAULT_R_PER_DUTY2, {}
+    keys = reduced_model_keys(ctx.models, c.mode_counts)
     keys = ["full"] if quick else keys
     verify = ctx.data["verify"]
     with warnings.catch_warnings():
@@ -364,7 +339,7 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
     pose_list = tuple(poses.values())
     arms = (nominal, mismatched)
 
-    tasks: list[Any] = []
+    tasks: list[Task[Any]] = []
     for k in keys:
         plans = tuple((p, np.asarray(plans_all[p][k])) for p in poses if p in plans_all and k in plans_all[p]
                       and np.asarray(plans_all[p][k]).shape[0] == round(seconds * 30))
@@ -394,13 +369,9 @@ def run_closed_loop_study(ctx: Any) -> dict[str, Any]:
     tasks.append(_PushTask(ctx.models["full"], noises["full"], rest_y, push_pose,
                            dataclasses.replace(nominal, push=Push(load, push_start)), seconds,
                            None if push_plan is None else np.asarray(push_plan), lqr_R))
-    floors = [] if quick else [_FloorTask(p, a) for a in arms for p in pose_list]
-    tasks += floors
+    tasks += [] if quick else [_FloorTask(p, a) for a in arms for p in pose_list]
 
-    if quick or ctx.executor is None:
-        outcomes = [_run_any(t) for t in tasks]
-    else:
-        outcomes = ctx.executor.map(_run_any, tasks, desc="closed-loop MPC")
+    outcomes = run_tasks(tasks, None if quick else ctx.executor, desc="closed-loop MPC")
     i = n_main
     main_runs = [r for o in outcomes[:n_main] for r in o]
     ablation_runs = {case.name: o for case, o in zip(ablation, outcomes[i:i + len(ablation)])}

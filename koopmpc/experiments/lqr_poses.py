@@ -39,7 +39,6 @@ __all__ = [
     "R_SENSITIVITY",
     "STEADY_WINDOW_S",
     "VARIANTS",
-    "ArmFactory",
     "PoseRun",
     "count_bound_violations",
     "make_lqr",
@@ -72,24 +71,6 @@ VARIANTS: dict[str, tuple[Law, Target, Clip]] = {
 #: Command weights of the sensitivity check (full run only; not used to choose R).
 R_SENSITIVITY = (1e3, 1e5)
 
-
-
-@dataclass(frozen=True)
-class ArmFactory:
-    """Picklable maker of identical simulated arms (same seed, noise and physics).
-
-    Calling it returns a fresh :class:`koopmpc.plants.HelicalArm`; two arms from one factory
-    given the same commands produce bit-identical data (same build).
-    """
-
-    seed: int = 0
-    marker_noise_mm: float = 0.1
-    params: Any = None
-
-    def __call__(self) -> Any:
-        from koopmpc.plants.helical_arm import HelicalArm
-
-        return HelicalArm(seed=self.seed, marker_noise_mm=self.marker_noise_mm, params=self.params)
 
 
 def rest_history(plant: Any, n_rows: int, u_rest: np.ndarray) -> np.ndarray:
@@ -291,7 +272,7 @@ def run_lqr_pose(
         With observables (its ``lift`` maps the history to ``z0``; reduced models included).
     arm_factory : callable
         ``arm_factory()`` returns a fresh plant with ``reset()``, ``step(plant_input)``, ``dt``
-        and (for the true error) ``markers_mm``; e.g. :class:`ArmFactory`.
+        and (for the true error) ``markers_mm``; e.g. a :class:`~koopmpc.plants.ArmSpec`.
     pose : TargetPose or array_like of shape (p,)
         Target (mm).
     seconds : float

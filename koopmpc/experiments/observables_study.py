@@ -8,12 +8,13 @@ divides by the motion of one sample, so marker noise dominates it (``docs/reprod
 
 from __future__ import annotations
 
+import csv
 import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -22,9 +23,7 @@ from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.files import atomic_open
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays, Monomials, Observable
-
-if TYPE_CHECKING:
-    from koopmpc.parallel import Executor
+from koopmpc.parallel import Executor, run_tasks
 
 
 def make_observable(family: str, size: int) -> Observable:
@@ -84,6 +83,10 @@ class StudyTask:
     verify: Dataset
     label: str = ""
 
+    def run(self) -> list[dict[str, Any]]:
+        """:func:`evaluate_task` of this task (in a worker process)."""
+        return evaluate_task(self)
+
 
 def evaluate_task(task: StudyTask) -> list[dict[str, Any]]:
     """Fit ``task``'s observable on growing training subsets; one-step errors on ``verify``.
@@ -131,8 +134,6 @@ class ObservablesStudy:
 
     def to_csv(self, path: str | Path) -> None:
         """Write every row to CSV."""
-        import csv
-
         keys = ["label", "family", "size", "n_lift", "n_samples", "rms", "aggregate", "median", "rmse_mm",
                 "n_pairs", "n_stationary", "rank", "fit_s", "reason"]
         with atomic_open(path, "w", newline="") as fh:
@@ -162,16 +163,14 @@ def run_observables_study(
         The delay counts and monomial orders to study (paper: 0..10 and 1..11).
     sample_counts : sequence of int
         Training sizes (clipped to the training set's length).
-    executor : object with ``map(fn, items, desc=...)``, optional
-        From :func:`koopmpc.parallel.get_executor`; sequential when None.
+    executor : Executor, optional
+        From :func:`koopmpc.parallel.get_executor`; in this process when None
+        (:func:`koopmpc.parallel.run_tasks`).
     label : str
         Tag stored in every row (e.g. the marker noise level).
     """
     counts = tuple(sorted({min(int(n), train.n_samples) for n in sample_counts}))
     tasks = [StudyTask("delays", d, counts, train, verify, label) for d in delays]
     tasks += [StudyTask("monomials", k, counts, train, verify, label) for k in monomial_orders]
-    if executor is None:
-        results = [evaluate_task(t) for t in tasks]
-    else:
-        results = executor.map(evaluate_task, tasks, desc=f"observables study {label}".strip())
+    results = run_tasks(tasks, executor, desc=f"observables study {label}".strip())
     return ObservablesStudy([row for rows in results for row in rows])

@@ -39,6 +39,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,15 +49,14 @@ import numpy as np
 from koopmpc._json import to_jsonable
 from koopmpc.control.input_map import InputMap
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.experiments.context import ARM_SEED_OFFSET, LQRSettings, OpenLoopPoses, StudyContext, StudySection
 from koopmpc.experiments.lqr_poses import (
-    ARM_SEED_OFFSET,
     DEFAULT_Q_PER_MM2,
     DEFAULT_R_PER_DUTY2,
     LATE_AFTER_S,
     R_SENSITIVITY,
     STEADY_WINDOW_S,
     VARIANTS,
-    ArmFactory,
     PoseRun,
     count_bound_violations,
     make_lqr,
@@ -74,7 +74,8 @@ from koopmpc.experiments.model_keys import (
 from koopmpc.experiments.pose_selection import TargetPose, choose_poses
 from koopmpc.experiments.poses_report import pose_report, write_error_curves, write_rows_csv
 from koopmpc.files import write_text_atomic
-from koopmpc.parallel import get_executor
+from koopmpc.parallel import run_tasks
+from koopmpc.plants.arm_spec import ArmSpec
 from koopmpc.plotting.control import plot_control_run, plot_error_curves
 
 __all__ = [
@@ -85,7 +86,6 @@ __all__ = [
     "R_SENSITIVITY",
     "STEADY_WINDOW_S",
     "VARIANTS",
-    "ArmFactory",
     "PoseRun",
     "TargetPose",
     "choose_poses",
@@ -115,28 +115,27 @@ class _Task:
     R: float
     variants: tuple[str, ...]
 
-
-def _run_task(task: _Task) -> list[tuple[str, PoseRun]] | str:
-    """``[(variant, run), ...]``, or a text saying why the LQR could not be built."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NumericalWarning)
-        try:
-            lqr = make_lqr(task.model, Q=task.Q, R=task.R)
-        except KoopmpcError as exc:
-            return f"LQR failed: {exc}"
-    im = lqr.input_map
-    if im is None:  # pragma: no cover - make_lqr always gives one
-        return "LQR failed: no input map"
-    history = rest_history(task.arm_factory(), task.model.observables.history_length, im.plant_inputs(im.lower))
-    out = []
-    for pose in task.poses:
-        for name in task.variants:
-            law, target, clip = VARIANTS.get(name, VARIANTS["deploy"])
-            controller = lqr.with_options(law=law, target=target)
-            run = run_lqr_pose(task.model, task.arm_factory, pose, seconds=task.seconds, controller=controller,
-                               clip=clip, model_label=task.label, history=history)
-            out.append((name, run))
-    return out
+    def run(self) -> list[tuple[str, PoseRun]] | str:
+        """``[(variant, run), ...]``, or a text saying why the LQR could not be built."""
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            try:
+                lqr = make_lqr(self.model, Q=self.Q, R=self.R)
+            except KoopmpcError as exc:
+                return f"LQR failed: {exc}"
+        im = lqr.input_map
+        if im is None:  # pragma: no cover - make_lqr always gives one
+            return "LQR failed: no input map"
+        history = rest_history(self.arm_factory(), self.model.observables.history_length, im.plant_inputs(im.lower))
+        out = []
+        for pose in self.poses:
+            for name in self.variants:
+                law, target, clip = VARIANTS.get(name, VARIANTS["deploy"])
+                controller = lqr.with_options(law=law, target=target)
+                run = run_lqr_pose(self.model, self.arm_factory, pose, seconds=self.seconds, controller=controller,
+                                   clip=clip, model_label=self.label, history=history)
+                out.append((name, run))
+        return out
 
 
 
@@ -147,16 +146,16 @@ def _rest_markers(plant: Any) -> np.ndarray:
     return y if true is None else np.asarray(true, dtype=float)
 
 
-def run_pose_study(ctx: Any) -> dict[str, Any]:
+def run_pose_study(ctx: StudyContext, *, arm: Callable[[], Any] | None = None) -> tuple[StudySection, OpenLoopPoses]:
     """The pose experiments of the reproduction (step 5 of :mod:`koopmpc.reproduce`).
 
     Uses ``ctx.config`` (``mode_counts``, ``control_seconds``, ``seed``, ``quick_mode``,
     ``marker_noise_mm``), ``ctx.data["verify"]``, ``ctx.models["full"]`` and the reduced models
     ``ctx.models[str(n)]``, ``ctx.out``, ``ctx.figure`` and ``ctx.executor``. Quick mode runs the
     full model and one reduced model (the middle mode count), in this process, in the main
-    variant only (and the literal law with the full model). A plant factory already in
-    ``ctx.shared["arm_factory"]`` is used instead of the default :class:`ArmFactory` (seed
-    ``seed + ARM_SEED_OFFSET``, the config's marker noise).
+    variant only (and the literal law with the full model). ``arm`` (a callable returning a fresh
+    plant) replaces the default :class:`~koopmpc.plants.ArmSpec` (seed ``ctx.arm_seed``, the
+    config's marker noise, no lost readings).
 
     Every (pose, model) pair runs in the variants of :data:`VARIANTS`: ``"deploy"`` (the paper's
     target and procedure, the main result), ``"least_squares_target"`` (koopmpc's default
@@ -164,23 +163,20 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
     ``"literal"`` (the paper's literal law); in a full run also ``"deploy"`` with each R of
     :data:`R_SENSITIVITY`.
 
-    Leaves for later steps in ``ctx.shared``: ``"poses"`` (name -> :class:`TargetPose`),
-    ``"arm_factory"``, ``"lqr_settings"`` (Q, R, seconds, warm-up samples, rest command, clip),
-    ``"lqr_plans"`` (pose -> model -> commands ``(T, 3)`` sent to the arm, main variant) and
-    ``"pose_runs"`` (pose -> model -> :class:`PoseRun`, main variant).
-
     Returns
     -------
-    dict
-        ``{"poses": {pose: {"open_loop_lqr": {model: steady-state error mm}, ...}},
-        "bounds_violations": int, "report": markdown}``.
+    StudySection
+        ``poses``: ``{pose: {"open_loop_lqr": {model: steady-state error mm}, ...}}``, the bound
+        violations and the report section.
+    OpenLoopPoses
+        For the closed-loop study: the poses, the arm, the LQR settings, the plans and runs
+        (main variant).
     """
     c = ctx.config
     out = Path(ctx.out)
     seconds = float(c.control_seconds)
-    arm_factory = ctx.shared.get("arm_factory") or ArmFactory(
-        seed=int(c.seed) + ARM_SEED_OFFSET, marker_noise_mm=float(c.marker_noise_mm)
-    )
+    arm_factory = arm if arm is not None else ArmSpec(
+        seed=int(c.seed) + ARM_SEED_OFFSET, marker_noise_mm=float(c.marker_noise_mm), dropout=0.0)
     poses = choose_poses(ctx.data["verify"], seed=int(c.seed), rest_y=_rest_markers(arm_factory()))
 
     keys = reduced_model_keys(ctx.models, c.mode_counts)
@@ -200,17 +196,13 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
         tasks += [_Task(k, ctx.models[k], tuple(poses.values()), arm_factory, seconds, DEFAULT_Q_PER_MM2, R,
                         (f"R={R:g}",)) for R in R_SENSITIVITY for k in keys]
     t0 = time.perf_counter()
-    if c.quick_mode or getattr(ctx, "executor", None) is None:
-        # in this process (a pool's start-up would cost more than it saves), with one BLAS thread
-        # like the pool's workers: same numbers, and OpenBLAS threads spin badly on a busy machine
-        with get_executor("sequential", progress=False) as sequential:
-            outcomes = sequential.map(_run_task, tasks)
-    else:
-        # the full model's tasks first: they take longest (a Riccati solve of n = 495)
-        order = sorted(range(len(tasks)), key=lambda i: -tasks[i].model.n_lift)
-        done = ctx.executor.map(_run_task, [tasks[i] for i in order], desc="open-loop LQR poses")
-        by_task = dict(zip(order, done))
-        outcomes = [by_task[i] for i in range(len(tasks))]
+    # quick: in this process (a pool's start-up would cost more than it saves), with one BLAS
+    # thread like the pool's workers (same numbers); else the full model's tasks first: they take
+    # longest (a Riccati solve of n = 495)
+    order = sorted(range(len(tasks)), key=lambda i: -tasks[i].model.n_lift)
+    done = run_tasks([tasks[i] for i in order], None if c.quick_mode else ctx.executor, desc="open-loop LQR poses")
+    by_task = dict(zip(order, done))
+    outcomes = [by_task[i] for i in range(len(tasks))]
     elapsed = time.perf_counter() - t0
 
     runs: dict[str, dict[str, dict[str, PoseRun]]] = {}  # variant -> pose -> model -> run
@@ -264,14 +256,13 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
         figures[f"{name}_3d"] = ctx.figure(key, path)
 
     full_model = ctx.models["full"]
-    ctx.shared["poses"] = poses
-    ctx.shared["arm_factory"] = arm_factory
-    ctx.shared["lqr_settings"] = {"Q": DEFAULT_Q_PER_MM2, "R": R0, "seconds": seconds, "clip": "deploy",
-                                  "law": VARIANTS["deploy"][0], "target": VARIANTS["deploy"][1],
-                                  "warmup_steps": full_model.observables.history_length - 1,
-                                  "u_rest": InputMap.valves().lower}
-    ctx.shared["lqr_plans"] = {p: {k: r.u for k, r in per.items()} for p, per in main.items()}
-    ctx.shared["pose_runs"] = main
+    assert full_model.observables is not None  # (lifted from data by fit_hdmd)
+    handoff = OpenLoopPoses(
+        poses=poses, arm=arm_factory,
+        lqr=LQRSettings(Q_per_mm2=DEFAULT_Q_PER_MM2, R_per_duty2=R0, seconds=seconds, clip="deploy",
+                        law=VARIANTS["deploy"][0], target=VARIANTS["deploy"][1],
+                        warmup_steps=full_model.observables.history_length - 1, u_rest=InputMap.valves().lower),
+        plans={p: {k: r.u for k, r in per.items()} for p, per in main.items()}, runs=main)
 
     def per_model(variant: str, name: str, attr: str, scale: float = 1.0) -> dict[str, Any]:
         return {k: (None if getattr(r, attr) is None else scale * getattr(r, attr))
@@ -296,6 +287,6 @@ def run_pose_study(ctx: Any) -> dict[str, Any]:
     violations = sum(r.bound_violations for per_pose in runs.values() for per in per_pose.values()
                      for r in per.values())
     report = pose_report(poses, runs, keys, failures, figures, seconds, elapsed, violations, arm_factory,
-                     quick=bool(c.quick_mode))
-    return {"poses": summary, "bounds_violations": violations, "report": report}
+                         quick=bool(c.quick_mode))
+    return StudySection(report=report, poses=summary, bounds_violations=violations), handoff
 

@@ -16,20 +16,30 @@ its own method reproduces and which need the better reduction.
 
 from __future__ import annotations
 
+import argparse
 import json
 import time
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import Any, cast
 
 import numpy as np
 
+from koopmpc.datasets import paper_dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.estimation.noise import noise_model
+from koopmpc.experiments.closed_loop import arm_controller, run_open_loop_lqr, run_pose_controller
+from koopmpc.experiments.context import ARM_SEED_OFFSET, ClosedLoopByModel, ReducedModels, StudyContext, StudySection
+from koopmpc.experiments.observables_study import add_marker_noise
+from koopmpc.experiments.pose_selection import choose_poses
 from koopmpc.files import write_text_atomic
-
-if TYPE_CHECKING:  # pragma: no cover
-    from koopmpc.spectral.reduce import Method
+from koopmpc.fit import fit_hdmd
+from koopmpc.observables import Delays
+from koopmpc.plants.arm_spec import DEFAULT_DROPOUT, ArmSpec
+from koopmpc.plotting.spectral import plot_output_modes, plot_reduced_eigenvalues, plot_tradeoff
+from koopmpc.spectral import Spectrum, reduce, spectrum
+from koopmpc.spectral.reduce import Method
 
 __all__ = ["BEST_METHOD", "OTHER_METHODS", "model_key", "reduce_all", "run_reduction_spectrum", "run_tradeoff"]
 
@@ -59,15 +69,13 @@ def _label(method: str) -> str:
 
 def reduce_all(model: Any, train: Any, sizes: Sequence[int], methods: Sequence[str]) -> dict[str, Any]:
     """Every method of ``methods`` at every size: ``{model_key(method, n): reduced model}``."""
-    from koopmpc.spectral import reduce
-
     out: dict[str, Any] = {}
     for method in methods:
         for n in sizes:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", NumericalWarning)
                 # reduce checks the name (one of spectral.reduce.Method)
-                out[model_key(method, n)] = reduce(model, int(n), train, method=cast("Method", method))
+                out[model_key(method, n)] = reduce(model, int(n), train, method=cast(Method, method))
     return out
 
 
@@ -86,12 +94,8 @@ def frequency_response_error(full: Any, reduced: Any, freqs_hz: Sequence[float] 
     return worst
 
 
-def _affine_ranking(ctx: Any, sizes: Sequence[int]) -> dict[str, Any]:
+def _affine_ranking(ctx: StudyContext, sizes: Sequence[int]) -> dict[str, Any]:
     """The paper's power ranking on the model fitted with a constant observable (one exact offset mode)."""
-    from koopmpc.fit import fit_hdmd
-    from koopmpc.observables import Delays
-    from koopmpc.spectral import reduce, spectrum
-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumericalWarning)
         affine = fit_hdmd(ctx.data["train"], Delays(ctx.config.n_delays_model), affine=True)
@@ -107,12 +111,12 @@ def _affine_ranking(ctx: Any, sizes: Sequence[int]) -> dict[str, Any]:
             "top_power_eigenvalues": [[float(z.real), float(z.imag)] for z in lam[top]]}
 
 
-def run_reduction_spectrum(ctx: Any, spec: Any) -> dict[str, Any]:
+def run_reduction_spectrum(ctx: StudyContext, spec: Spectrum) -> tuple[StudySection, ReducedModels]:
     """Reduce ``ctx.models["full"]`` by every method; numbers, figures and the report's lines.
 
     Parameters
     ----------
-    ctx : reproduction context
+    ctx : StudyContext
         ``ctx.models`` (``"full"`` and the paper's ``str(n)``), ``ctx.data["train"]`` /
         ``["verify"]``, ``ctx.config.mode_counts``, ``ctx.out``, ``ctx.figure``.
     spec : Spectrum
@@ -120,42 +124,41 @@ def run_reduction_spectrum(ctx: Any, spec: Any) -> dict[str, Any]:
 
     Returns
     -------
-    dict
-        ``{"summary": ..., "report": markdown}``; the best method's models are added to
-        ``ctx.models`` and every reduced model to ``ctx.shared["reduced_models"]``.
+    StudySection
+        ``summary``: ``{"reduction": ...}``; the report's lines.
+    ReducedModels
+        Every reduced model (the paper's and the other methods'), the best method's models for
+        the control studies (``control_models``) and the one-step errors for the trade-off.
     """
-    from koopmpc.plotting.spectral import plot_output_modes, plot_reduced_eigenvalues
-
     t0 = time.perf_counter()
     c = ctx.config
     sizes = tuple(int(n) for n in c.mode_counts)
     full = ctx.models["full"]
     verify = ctx.data["verify"]
     others = reduce_all(full, ctx.data["train"], sizes, (BEST_METHOD, *OTHER_METHODS))
-    for n in sizes:
-        ctx.models[model_key(BEST_METHOD, n)] = others[model_key(BEST_METHOD, n)]
-    ctx.shared["reduced_models"] = {**{str(n): ctx.models[str(n)] for n in sizes if str(n) in ctx.models}, **others}
+    control_models = {model_key(BEST_METHOD, n): others[model_key(BEST_METHOD, n)] for n in sizes}
+    reduced_models = {**{str(n): ctx.models[str(n)] for n in sizes if str(n) in ctx.models}, **others}
     full_err = full.one_step_errors(verify)
     table: dict[str, dict[str, Any]] = {"full": {"method": "full", "n_lift": full.n_lift, **full_err.as_dict()}}
-    for key, model in ctx.shared["reduced_models"].items():
+    for key, model in reduced_models.items():
         e = model.one_step_errors(verify)
         table[key] = {"method": _method_of(key), "n_lift": model.n_lift, **e.as_dict(),
                       "ratio_to_full": e.rmse / full_err.rmse,
                       "spectral_radius": model.spectral_radius,
                       "lift": model.fit_info.get("lift", "eigenfunctions")}
-    for key, model in ctx.shared["reduced_models"].items():
+    for key, model in reduced_models.items():
         table[key]["frequency_response_error"] = frequency_response_error(full, model)
     affine = _affine_ranking(ctx, sizes)
-    ctx.shared["reduction"] = {"one_step_rmse_mm": {k: v["rmse"] for k, v in table.items()},
-                               "n_lift": {k: v["n_lift"] for k, v in table.items()}}
+    reduction = ReducedModels(models=reduced_models, control_models=control_models,
+                              one_step_rmse_mm={k: v["rmse"] for k, v in table.items()},
+                              n_lift={k: v["n_lift"] for k, v in table.items()})
     write_text_atomic(Path(ctx.out) / "reduction_one_step.json",
                       json.dumps({"models": table, "affine": affine}, indent=2, default=float))
     mid = sizes[len(sizes) // 2] if sizes else None
     figs = {}
     if mid is not None:
-        shown = {_label(m): ctx.shared["reduced_models"][model_key(m, mid)] for m in ("modes", *OTHER_METHODS,
-                                                                                     BEST_METHOD)
-                 if model_key(m, mid) in ctx.shared["reduced_models"]}
+        shown = {_label(m): reduced_models[model_key(m, mid)] for m in ("modes", *OTHER_METHODS, BEST_METHOD)
+                 if model_key(m, mid) in reduced_models}
         figs["eig"] = ctx.figure("reduced_eigenvalues", plot_reduced_eigenvalues(
             spec, shown, Path(ctx.out) / "reduced_eigenvalues.png",
             title=f"{mid}-state reductions of the {full.n_lift}-state model"))
@@ -163,9 +166,9 @@ def run_reduction_spectrum(ctx: Any, spec: Any) -> dict[str, Any]:
             {"full": full, **shown}, Path(ctx.out) / "output_modes.png",
             title="Slowest modes in marker space (norm per marker)"))
     elapsed = time.perf_counter() - t0
-    return {"summary": {"one_step": table, "affine_power_ranking": affine, "best_method": BEST_METHOD,
-                        "runtime_s": elapsed},
-            "report": _spectrum_report(table, affine, sizes, figs, full_err.rmse, elapsed)}
+    summary = {"one_step": table, "affine_power_ranking": affine, "best_method": BEST_METHOD, "runtime_s": elapsed}
+    report = _spectrum_report(table, affine, sizes, figs, full_err.rmse, elapsed)
+    return StudySection(report=report, summary={"reduction": summary}), reduction
 
 
 def _fmt(x: Any, digits: int = 3) -> str:
@@ -242,24 +245,29 @@ def _closed_loop_number(entry: Any, field: str) -> float | None:
     return float(v) if np.isfinite(float(v)) else None
 
 
-def run_tradeoff(ctx: Any) -> dict[str, Any]:
+def run_tradeoff(ctx: StudyContext, reduction: ReducedModels | None,
+                 closed_loop_by_model: ClosedLoopByModel | None = None) -> StudySection:
     """The trade-off figure and the verdict on the paper's claims (after the closed-loop step).
 
-    Uses ``ctx.shared["reduction"]`` (this module's step-4 numbers), and, when present,
-    ``ctx.shared["closed_loop_by_model"]`` (``{key: {"n_lift", "steady_state_mm", "rms_mm",
-    "step_us"}}``, from the closed-loop study) and ``ctx.summary["poses"]`` (open-loop LQR).
+    Parameters
+    ----------
+    ctx : StudyContext
+        ``ctx.config.mode_counts``, ``ctx.out``, ``ctx.figure`` and ``ctx.summary["poses"]``
+        (open-loop LQR).
+    reduction : ReducedModels, optional
+        From :func:`run_reduction_spectrum` (the one-step errors and sizes).
+    closed_loop_by_model : ClosedLoopByModel, optional
+        From the closed-loop study (``{key: {"n_lift", "steady_state_mm", "rms_mm", "step_us"}}``);
+        None when it did not run.
 
     Returns
     -------
-    dict
-        ``{"summary": rows, "report": markdown}``.
+    StudySection
+        ``summary``: ``{"reduction_tradeoff": rows}``; the report section.
     """
-    from koopmpc.plotting.spectral import plot_tradeoff
-
-    red = ctx.shared.get("reduction") or {}
-    one_step = red.get("one_step_rmse_mm", {})
-    sizes_by_key = red.get("n_lift", {})
-    cl = ctx.shared.get("closed_loop_by_model") or {}
+    one_step: Mapping[str, float] = reduction.one_step_rmse_mm if reduction is not None else {}
+    sizes_by_key: Mapping[str, int] = reduction.n_lift if reduction is not None else {}
+    cl = closed_loop_by_model or {}
     rows = []
     for key in sorted(set(one_step) | set(cl)):
         method = _method_of(key)
@@ -276,10 +284,10 @@ def run_tradeoff(ctx: Any) -> dict[str, Any]:
                          title="Model size: one-step and closed-loop error, controller cost")
     fig = ctx.figure("reduction_tradeoff", path)
     write_text_atomic(Path(ctx.out) / "reduction_tradeoff.json", json.dumps(rows, indent=2, default=float))
-    return {"summary": rows, "report": _tradeoff_report(rows, fig, bool(cl), ctx)}
+    return StudySection(report=_tradeoff_report(rows, fig, bool(cl), ctx), summary={"reduction_tradeoff": rows})
 
 
-def _tradeoff_report(rows: Sequence[Mapping[str, Any]], fig: str, have_cl: bool, ctx: Any) -> str:
+def _tradeoff_report(rows: Sequence[Mapping[str, Any]], fig: str, have_cl: bool, ctx: StudyContext) -> str:
     by_key = {r["key"]: r for r in rows}
     full = by_key.get("full", {})
     sizes = [int(n) for n in ctx.config.mode_counts]
@@ -303,7 +311,7 @@ def _tradeoff_report(rows: Sequence[Mapping[str, Any]], fig: str, have_cl: bool,
             + "\n".join(lines) + "\n" + note + "\n" + claims + f"\n\n![trade-off]({fig})\n")
 
 
-def _claims(by_key: Mapping[str, Any], sizes: Sequence[int], ctx: Any) -> str:
+def _claims(by_key: Mapping[str, Any], sizes: Sequence[int], ctx: StudyContext) -> str:
     full = by_key.get("full", {})
     f1 = full.get("one_step_mm")
     out = ["**Which of the paper's claims hold here:**\n"]
@@ -321,7 +329,7 @@ def _claims(by_key: Mapping[str, Any], sizes: Sequence[int], ctx: Any) -> str:
             "- *\"Decreases computational complexity without sacrificing predictive power\"* (one-step "
             f"prediction, full model {_fmt(f1)} mm): with the paper's mode selection {verdict[paper_ok]}: "
             f"{listing(paper, 'modes')}; with balanced truncation {verdict[best_ok]}: {listing(best, 'states')}.")
-    poses = ctx.summary.get("poses", {}) if hasattr(ctx, "summary") else {}
+    poses = ctx.summary.get("poses", {})
     for name, entry in poses.items():
         ol = entry.get("open_loop_lqr") or {}
         if "full" not in ol:
@@ -363,12 +371,9 @@ def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, 
         One row per (model, arm, pose): steady-state and RMS error (mm) closed and open loop,
         the controller's median time per sample (ms).
     """
-    from koopmpc.estimation.noise import noise_model
-    from koopmpc.experiments.closed_loop import ArmSpec, arm_controller, run_open_loop_lqr, run_pose_controller
-    from koopmpc.experiments.poses import ARM_SEED_OFFSET, choose_poses
-
-    nominal = ArmSpec(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm)
-    mismatched = ArmSpec.mismatched(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm)
+    nominal = ArmSpec(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
+    mismatched = ArmSpec.mismatched(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm,
+                                    dropout=DEFAULT_DROPOUT)
     probe = nominal()
     probe.reset()
     rest_y = np.asarray(probe.markers_mm, dtype=float)
@@ -397,13 +402,6 @@ def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m koopmpc.experiments.reduction_study``: one-step errors and the closed-loop check."""
-    import argparse
-
-    from koopmpc.datasets import paper_dataset
-    from koopmpc.experiments.observables_study import add_marker_noise
-    from koopmpc.fit import fit_hdmd
-    from koopmpc.observables import Delays
-
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("--duration", type=float, default=1800.0, help="seconds of simulated data (paper: 1800)")
     ap.add_argument("--seed", type=int, default=0)

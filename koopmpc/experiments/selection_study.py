@@ -20,6 +20,7 @@ from typing import Any
 from koopmpc.data import Dataset
 from koopmpc.errors import NumericalWarning
 from koopmpc.observables import Delays
+from koopmpc.plotting.selection import plot_prediction_errors, plot_selection
 from koopmpc.prediction import range_of_outputs
 from koopmpc.selection import SelectionResult, candidate_grid, ridge_reference, select
 
@@ -53,8 +54,6 @@ def run_selection_study(ctx: Any) -> dict[str, Any]:
         ``{"summary": {...}, "report": markdown}``; writes ``selection.json``, ``selection.csv``,
         ``selected_model.npz``, ``selection_scores.png`` and ``prediction_vs_horizon.png``.
     """
-    from koopmpc.plotting.selection import plot_prediction_errors
-
     train, verify = ctx.data["train"], ctx.data["verify"]
     paper = ctx.models["full"]
     quick = bool(getattr(ctx.config, "quick_mode", False))
@@ -130,8 +129,6 @@ def run_select_command(args: argparse.Namespace, data: Dataset) -> int:
     args.outputs.check_all(names)
     train, test = data.split(args.train_fraction, per_episode=data.n_episodes > 1)
     result = select(train, None, horizon=args.horizon, folds=args.folds, executor=args.executor)
-    from koopmpc.plotting.selection import plot_selection
-
     model_path = result.model.save(args.outputs.claim("model.npz"))
     result.to_json(args.outputs.claim("selection.json"))
     result.to_csv(args.outputs.claim("selection.csv"))
