@@ -16,241 +16,33 @@ spend per sample. Time convention as in ``docs/architecture.md``: ``u[k]`` is he
 from __future__ import annotations
 
 import copy
-import csv
-import inspect
 import time
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from koopmpc._validation import as_array, check_shape, positive_float, positive_int
+from koopmpc.control.input_map import InputMap
 from koopmpc.errors import KoopmpcError
-from koopmpc.files import atomic_open, savez_atomic
+from koopmpc.loop_result import LoopResult
+from koopmpc.protocols import ControlLaw, Estimator, OutputFeedback, Plant, RateAwareController, StateFeedback
 
 __all__ = ["LoopResult", "run_closed_loop", "run_controller", "run_open_loop"]
 
 
-@dataclass
-class LoopResult:
-    """Record of a closed- or open-loop run of ``steps`` samples.
-
-    Attributes
-    ----------
-    t : ndarray, shape (steps + 1,)
-        Sample times (s), ``t[0] = 0`` at the first recorded measurement.
-    y : ndarray, shape (steps + 1, p)
-        Measured outputs as the controller saw them (noisy; NaN where markers were lost), mm.
-    u : ndarray, shape (steps, m)
-        Commands; ``u[k]`` is held from ``t[k]`` to ``t[k + 1]``.
-    valves : ndarray, shape (steps, k)
-        Signals the plant received (for the arm's valve map: inlets ``u`` then exhausts ``1 - u``).
-    dt : float
-        Sample period (s).
-    z_hat : ndarray of shape (steps + 1, n), or None
-        Lifted state estimates after each measurement (None in an open-loop run without estimator).
-    disturbance_hat : ndarray of shape (steps + 1, n_d), or None
-        Disturbance estimates of an offset-free estimator.
-    y_ref : ndarray of shape (steps + 1, p), or None
-        Reference at each sample (None in an open-loop run).
-    y_true : ndarray of shape (steps + 1, p), or None
-        Noise-free outputs, when the plant offers them (``true_output()`` or ``markers_mm``).
-    valves_effective : ndarray of shape (steps, k_eff), or None
-        Duty cycles the plant's valves actually held (after clipping and play), when the plant
-        offers them (``valve_duty``), read after each step.
-    status : list
-        Per step: a copy of the controller's ``status`` after its call (None if it has none).
-    step_time_s : ndarray, shape (steps,)
-        Controller plus estimator time per step (s); the plant's simulation time is excluded.
-    controller_time_s, estimator_time_s : ndarray, shape (steps,)
-        The two parts of ``step_time_s``.
-    """
-
-    t: np.ndarray
-    y: np.ndarray
-    u: np.ndarray
-    valves: np.ndarray
-    dt: float
-    z_hat: np.ndarray | None = None
-    disturbance_hat: np.ndarray | None = None
-    y_ref: np.ndarray | None = None
-    y_true: np.ndarray | None = None
-    valves_effective: np.ndarray | None = None
-    status: list[Any] = field(default_factory=list)
-    step_time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    controller_time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
-    estimator_time_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
-
-    @property
-    def steps(self) -> int:
-        """Number of control steps (inputs)."""
-        return self.u.shape[0]
-
-    # ------------------------------------------------------------------ errors
-    def marker_error_mm(
-        self, y_true: np.ndarray | None = None, *, coords_per_marker: int | None = None
-    ) -> np.ndarray:
-        """Per-sample tracking error: RMS over markers of the marker position error, mm.
-
-        Parameters
-        ----------
-        y_true : ndarray of shape (steps + 1, p), optional
-            Outputs to compare with :attr:`y_ref`. Default: :attr:`y_true` if recorded, else
-            the measured :attr:`y` (then marker noise adds to the error; lost markers are
-            skipped).
-        coords_per_marker : int, optional
-            Coordinates per marker (3 for xyz markers). Default 3 when ``p`` is a multiple of
-            3, else 1 (each output its own "marker").
-
-        Returns
-        -------
-        ndarray, shape (steps + 1,)
-            ``sqrt(mean_markers ||y_marker - y_ref_marker||^2)``; NaN where no marker was seen.
-        """
-        if self.y_ref is None:
-            raise KoopmpcError("this result has no y_ref (an open-loop run); the error needs a reference")
-        Y = self._outputs(y_true)
-        p = Y.shape[1]
-        if coords_per_marker is None:
-            c = 3 if p % 3 == 0 else 1
-        else:
-            c = positive_int(coords_per_marker, "coords_per_marker")
-        if p % c:
-            raise KoopmpcError(f"coords_per_marker = {c} does not divide the {p} outputs")
-        sq = ((Y - self.y_ref) ** 2).reshape(Y.shape[0], p // c, c).sum(axis=2)
-        seen = np.isfinite(sq)
-        counts = seen.sum(axis=1)
-        total = np.where(seen, sq, 0.0).sum(axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(counts > 0, np.sqrt(total / np.maximum(counts, 1)), np.nan)
-
-    def rms_error_mm(
-        self,
-        last_s: float = 2.0,
-        y_true: np.ndarray | None = None,
-        *,
-        coords_per_marker: int | None = None,
-    ) -> float:
-        """RMS over markers and samples of the tracking error over the last ``last_s`` seconds, mm.
-
-        Parameters
-        ----------
-        last_s : float
-            Window length (s), counted back from the last sample; the window holds
-            ``round(last_s / dt)`` samples (at least 1).
-        y_true, coords_per_marker
-            As in :meth:`marker_error_mm` (by default the noise-free outputs when recorded).
-
-        Returns
-        -------
-        float
-            ``sqrt(mean over samples and markers of ||y_marker - y_ref_marker||^2)``.
-        """
-        last_s = positive_float(last_s, "last_s")
-        err = self.marker_error_mm(y_true, coords_per_marker=coords_per_marker)
-        k = max(1, min(err.shape[0], round(last_s / self.dt)))
-        window = err[-k:]
-        window = window[np.isfinite(window)]
-        if window.size == 0:
-            raise KoopmpcError(f"no marker was seen in the last {last_s} s")
-        return float(np.sqrt(np.mean(window**2)))
-
-    def _outputs(self, y_true: np.ndarray | None) -> np.ndarray:
-        if y_true is None:
-            return self.y_true if self.y_true is not None else self.y
-        Y = as_array(y_true, "y_true", ndim=2, allow_nan=True)
-        check_shape(Y, self.y.shape, "y_true")
-        return Y
-
-    # ------------------------------------------------------------------ files
-    def _arrays(self) -> dict[str, np.ndarray]:
-        out = {
-            "t": self.t,
-            "y": self.y,
-            "u": self.u,
-            "valves": self.valves,
-            "dt": np.array(self.dt),
-            "step_time_s": self.step_time_s,
-            "controller_time_s": self.controller_time_s,
-            "estimator_time_s": self.estimator_time_s,
-        }
-        for name in ("z_hat", "disturbance_hat", "y_ref", "y_true", "valves_effective"):
-            value = getattr(self, name)
-            if value is not None:
-                out[name] = value
-        return out
-
-    def to_npz(self, path: str | Path) -> Path:
-        """Write every array (and the statuses as text) to an NPZ file, without pickle, atomically; returns the path."""
-        arrays: dict[str, Any] = self._arrays()
-        arrays["status"] = np.array([_status_text(s) for s in self.status], dtype=str)
-        return savez_atomic(path, **arrays)
-
-    @classmethod
-    def from_npz(cls, path: str | Path) -> LoopResult:
-        """Read a file written by :meth:`to_npz` (statuses come back as their text).
-
-        Raises
-        ------
-        ModelFileError
-            If the file is missing, unreadable or truncated, or a field is missing, unknown, or of
-            the wrong type or shape (the message names the file and the field).
-        """
-        from koopmpc._loaders import loop_result_fields
-
-        return cls(**loop_result_fields(Path(path)))
-
-    def to_csv(self, path: str | Path) -> Path:
-        """One row per sample: ``t``, outputs, references, true outputs, disturbances, commands, valves,
-        timing and status (the last sample has no command). ``z_hat`` is left out (see :meth:`to_npz`).
-        """
-        path = Path(path)
-        n = self.t.shape[0]
-        columns: list[tuple[str, np.ndarray]] = [("t_s", self.t[:, None])]
-
-        def add(prefix: str, arr: np.ndarray | None, pad: bool = False) -> None:
-            if arr is None:
-                return
-            if pad:
-                arr = np.vstack([arr, np.full((1, arr.shape[1]), np.nan)])
-            columns.append((prefix, arr))
-
-        add("y", self.y)
-        add("y_ref", self.y_ref)
-        add("y_true", self.y_true)
-        add("d", self.disturbance_hat)
-        add("u", self.u, pad=True)
-        add("valve", self.valves, pad=True)
-        add("valve_effective", self.valves_effective, pad=True)
-        add("step_time_s", self.step_time_s[:, None], pad=True)
-        header = []
-        for prefix, arr in columns:
-            header += [prefix] if arr.shape[1] == 1 and prefix.endswith("_s") else [
-                f"{prefix}{j}" for j in range(arr.shape[1])
-            ]
-        table = np.hstack([arr for _, arr in columns])
-        status = [_status_text(s) for s in self.status] + [""] * (n - len(self.status))
-        with atomic_open(path, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow([*header, "status"])
-            for i in range(n):
-                writer.writerow([*("" if np.isnan(v) else repr(float(v)) for v in table[i]), status[i]])
-        return path
-
-
 # ---------------------------------------------------------------------- runs
 def run_closed_loop(
-    plant: Any,
-    controller: Any,
-    estimator: Any,
-    y_ref: Any,
+    plant: Plant,
+    controller: StateFeedback | ControlLaw,
+    estimator: Estimator,
+    y_ref: ArrayLike | Callable[[float], ArrayLike],
     steps: int,
     *,
-    input_map: Any = None,
-    y0_history: Any = None,
-    u0: Any = None,
+    input_map: InputMap | None = None,
+    y0_history: ArrayLike | None = None,
+    u0: ArrayLike | None = None,
     warmup_steps: int = 0,
     progress: bool = False,
 ) -> LoopResult:
@@ -258,21 +50,28 @@ def run_closed_loop(
 
     Parameters
     ----------
-    plant : object
+    plant : Plant
         ``.reset() -> y (p,)``, ``.step(plant_inputs) -> y (p,)``, ``.dt`` (s), e.g.
-        :class:`koopmpc.plants.HelicalArm`. Optional: ``.true_output()`` or ``.markers_mm``
-        (noise-free outputs, recorded as :attr:`LoopResult.y_true`) and ``.valve_duty``.
-    controller : object
-        ``.step(z, y_ref, disturbance=None) -> u`` (MPC), ``.control(z, y_ref, disturbance=None)
-        -> u`` (LQR), or a callable ``(z, y_ref) -> u``; its ``.status`` is recorded each step.
-        With an output-disturbance estimator the disturbance is passed as ``disturbance=`` (or,
-        to a controller without that argument, the reference ``y_ref - d`` is passed instead).
-    estimator : LiftedKalmanFilter
-        Anything with ``.initialize_from_history(y_history, u_history)``, ``.update(y, u) -> z``,
-        ``.model`` (its ``n_inputs``), ``.history_length``, ``.input_history_length`` and
-        ``.disturbance``/``.disturbance_model``. With ``disturbance_model == "input"`` the
-        command sent is the controller's minus the disturbance estimate (``u - d``, so that the
-        plant's effective input is what the controller asked for), clipped to the bounds.
+        :class:`koopmpc.plants.HelicalArm` (:class:`koopmpc.protocols.Plant`). Optional:
+        ``.true_output()`` or ``.markers_mm`` (noise-free outputs, recorded as
+        :attr:`LoopResult.y_true`) and ``.valve_duty``.
+    controller : StateFeedback or ControlLaw
+        An object with ``.step(z, y_ref, disturbance=None) -> u`` (:class:`MPC`, :class:`LQR`;
+        :class:`koopmpc.protocols.StateFeedback`), or a plain function ``(z, y_ref) -> u``; an
+        object's ``.status`` is recorded each step. With an output-disturbance estimator the
+        disturbance is passed to an object as ``disturbance=``, and to a function as the
+        shifted reference ``y_ref - d``. A controller that remembers its last input
+        (:class:`koopmpc.protocols.RateAwareController`: ``u_prev`` and ``reset(u_prev=)``, the
+        MPC) is reset with ``u0`` first, so its rate terms apply from the first move and no
+        second QP is built during the loop.
+    estimator : Estimator
+        E.g. :class:`~koopmpc.estimation.LiftedKalmanFilter` (:class:`koopmpc.protocols.Estimator`):
+        ``.initialize_from_history(y_history, u_history, warn=)``, ``.update(y, u) -> z``,
+        ``.model`` (its ``B`` gives the model's inputs), ``.history_length``,
+        ``.input_history_length``, ``.z`` and ``.disturbance``/``.disturbance_model``. With
+        ``disturbance_model == "input"`` the command sent is the controller's minus the
+        disturbance estimate (``u - d``, so that the plant's effective input is what the
+        controller asked for), clipped to the bounds.
     y_ref : array_like of shape (p,) or (steps, p) or (steps + 1, p), or callable
         Constant pose, a trajectory (row ``k`` used at sample ``k``), or a function of time
         ``t`` (s) returning the pose (a moving target).
@@ -311,13 +110,12 @@ def run_closed_loop(
     if model is None:
         raise KoopmpcError(f"estimator must have a model attribute, got {type(estimator).__name__}")
     io = _InputPath(input_map, int(np.asarray(model.B).shape[1]), u0)
-    kind = getattr(estimator, "disturbance_model", None)
+    kind = estimator.disturbance_model
 
-    reset = getattr(controller, "reset", None)
-    if callable(reset) and "u_prev" in inspect.signature(reset).parameters:
+    if isinstance(controller, RateAwareController):
         # the controller learns the input applied before the loop (MPC: its rate penalty and
         # limits apply from the first move, and no second QP is built during the loop)
-        reset(u_prev=io.u0)
+        controller.reset(u_prev=io.u0)
     y0 = _measurement(plant.reset(), "plant.reset()")
     p = y0.shape[0]
     ref_rows = _reference(y_ref, steps, p, dt)
@@ -338,6 +136,7 @@ def run_closed_loop(
         d = estimator.disturbance
         u = law(estimator.z, ref_rows[k], d if kind == "output" else None)
         if kind == "input":
+            assert d is not None  # (an input-disturbance estimator has an estimate)
             u = u - io.command_offset(d)  # z+ = A z + B (u + d): ask for u - d
         u = io.clip(u)
         t1 = time.perf_counter()
@@ -353,13 +152,13 @@ def run_closed_loop(
 
 
 def run_controller(
-    plant: Any,
-    controller: Any,
-    y_ref: Any,
+    plant: Plant,
+    controller: OutputFeedback,
+    y_ref: ArrayLike | Callable[[float], ArrayLike],
     steps: int,
     *,
     warmup_steps: int = 0,
-    u0: Any = None,
+    u0: ArrayLike | None = None,
     preview: bool = True,
     progress: bool = False,
 ) -> LoopResult:
@@ -372,10 +171,11 @@ def run_controller(
 
     Parameters
     ----------
-    plant : object
+    plant : Plant
         As in :func:`run_closed_loop`.
-    controller : KoopmanController
-        Anything with ``reset(y_history, u_history)``, ``step(y, y_ref) -> u``, ``input_map``,
+    controller : OutputFeedback
+        E.g. :class:`~koopmpc.control.KoopmanController` (:class:`koopmpc.protocols.OutputFeedback`):
+        ``reset(y_history, u_history, u_held=)``, ``step(y, y_ref) -> u``, ``input_map``,
         ``horizon`` and ``status`` (its ``estimate`` and ``disturbance`` are recorded).
     y_ref : array_like of shape (p,), (steps, p) or (steps + 1, p), or callable
         Target: constant, one row per sample, or a function of time (s, ``t = 0`` at the first
@@ -427,6 +227,8 @@ def run_controller(
             ref = ref_rows[-1]
         u = controller.step(y, ref)
         st = controller.status
+        if st is None:
+            raise KoopmpcError(f"{type(controller).__name__}.step() left no status")
         z_hat.append(np.asarray(st.estimate, dtype=float))
         if st.disturbance is not None:
             d_hat.append(np.asarray(st.disturbance, dtype=float))
@@ -441,23 +243,23 @@ def run_controller(
 
 
 def run_open_loop(
-    plant: Any,
-    U: Any,
+    plant: Plant,
+    U: ArrayLike,
     *,
-    estimator: Any = None,
-    input_map: Any = None,
-    y0_history: Any = None,
+    estimator: Estimator | None = None,
+    input_map: InputMap | None = None,
+    y0_history: ArrayLike | None = None,
     progress: bool = False,
 ) -> LoopResult:
     """Play a precomputed command sequence ``U (steps, m)`` on the plant from its reset.
 
     Parameters
     ----------
-    plant : object
+    plant : Plant
         As in :func:`run_closed_loop`.
     U : array_like, shape (steps, m)
         Commands; ``U[k]`` is held from sample ``k`` to ``k + 1`` (e.g. ``LQR.plan``'s output).
-    estimator : LiftedKalmanFilter, optional
+    estimator : Estimator, optional
         If given, run alongside (initialised as in :func:`run_closed_loop` with ``u0 = U[0]``)
         and its estimates recorded, e.g. to judge a filter on open-loop data.
     input_map : InputMap, optional
@@ -598,30 +400,25 @@ class _Recorder:
         )
 
 
-def _control_law(controller: Any) -> Callable[[np.ndarray, np.ndarray, np.ndarray | None], Any]:
-    """``law(z, y_ref, d)`` calling the controller's ``step``/``control``/``__call__``."""
-    for name in ("step", "control"):
-        fn = getattr(controller, name, None)
-        if callable(fn):
-            break
-    else:
-        if not callable(controller):
-            raise KoopmpcError(
-                f"controller must have a step(z, y_ref) or control(z, y_ref) method or be callable, "
-                f"got {type(controller).__name__}"
-            )
-        fn = controller
-    try:
-        params = inspect.signature(fn).parameters.values()
-        takes_d = any(q.name == "disturbance" or q.kind is q.VAR_KEYWORD for q in params)
-    except (TypeError, ValueError):  # builtins without a signature
-        takes_d = False
+def _control_law(controller: StateFeedback | ControlLaw) -> Callable[[np.ndarray, np.ndarray, np.ndarray | None], Any]:
+    """``law(z, y_ref, d)``: a state feedback's ``step`` (``disturbance=d``) or a control law of ``y_ref - d``."""
+    if isinstance(controller, StateFeedback):
+        step = controller.step
+
+        def feedback(z: np.ndarray, y_ref: np.ndarray, d: np.ndarray | None) -> Any:
+            return step(z, y_ref) if d is None else step(z, y_ref, disturbance=d)
+
+        return feedback
+    if not callable(controller):
+        raise KoopmpcError(
+            f"controller must have a step(z, y_ref, disturbance=None) method or be a function (z, y_ref) -> u, "
+            f"got {type(controller).__name__}"
+        )
+    fn = controller
 
     def law(z: np.ndarray, y_ref: np.ndarray, d: np.ndarray | None) -> Any:
         if d is None:
             return fn(z, y_ref)
-        if takes_d:
-            return fn(z, y_ref, disturbance=d)
         return fn(z, y_ref - d)  # the contract: offset-free control tracks y_ref - d
 
     return law
@@ -649,25 +446,20 @@ def _reference(y_ref: Any, steps: int, p: int, dt: float) -> np.ndarray:
     return rows
 
 
-def _initialize(estimator: Any, y0: np.ndarray, y0_history: Any, u_model: np.ndarray) -> None:
+def _initialize(estimator: Estimator, y0: np.ndarray, y0_history: ArrayLike | None, u_model: np.ndarray) -> None:
     """Start the estimator from the lift of the initial history, the model input held before it.
 
     Without ``y0_history`` the plant is taken to start at rest: the reset measurement repeated, and
     a marker lost at the reset takes the model's rest output (no warning: that is the assumption).
     """
-    from koopmpc.estimation import LiftedKalmanFilter
-
     if y0_history is None:
-        y_hist = np.tile(y0, (max(1, int(getattr(estimator, "history_length", 1))), 1))
+        y_hist = np.tile(y0, (max(1, int(estimator.history_length)), 1))
     else:
         hist = as_array(y0_history, "y0_history", ndim=2, allow_nan=True)
         check_shape(hist, (None, y0.shape[0]), "y0_history")
         y_hist = np.vstack([hist, y0[None, :]])
-    u_hist = np.tile(u_model, (max(1, int(getattr(estimator, "input_history_length", 0))), 1))
-    if isinstance(estimator, LiftedKalmanFilter):
-        estimator.initialize_from_history(y_hist, u_hist, warn=y0_history is not None)
-    else:
-        estimator.initialize_from_history(y_hist, u_hist)
+    u_hist = np.tile(u_model, (max(1, int(estimator.input_history_length)), 1))
+    estimator.initialize_from_history(y_hist, u_hist, warn=y0_history is not None)
 
 
 def _measurement(y: Any, where: str) -> np.ndarray:
@@ -685,7 +477,3 @@ def _true_output(plant: Any) -> np.ndarray | None:
 def _valve_duty(plant: Any) -> np.ndarray | None:
     value = getattr(plant, "valve_duty", None)
     return None if value is None else np.asarray(value, dtype=float).reshape(-1)
-
-
-def _status_text(status: Any) -> str:
-    return "" if status is None else str(status)

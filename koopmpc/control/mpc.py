@@ -44,6 +44,7 @@ from koopmpc.control.qp import CvxpySolver, QPInfo, QPSolver
 from koopmpc.control.sparse import sparse_qp
 from koopmpc.control.steady_state import SteadyStateSolver
 from koopmpc.errors import KoopmpcError
+from koopmpc.protocols import StateSpaceModel
 
 __all__ = ["MPC", "MPCPlan", "MPCStatus"]
 
@@ -136,7 +137,7 @@ class MPC(CvxpyConstraints):
 
     def __init__(
         self,
-        model: Any,
+        model: StateSpaceModel,
         horizon: int,
         Q: Any,
         R: Any,

@@ -38,6 +38,7 @@ from koopmpc.estimation.gains import steady_state_prior as _solve_prior
 from koopmpc.estimation.gains import symmetric as _symmetric
 from koopmpc.estimation.startup import fill_missing_history, start_history
 from koopmpc.estimation.startup import rest_output as _rest_output
+from koopmpc.protocols import LinearModel, StateSpaceModel
 
 __all__ = ["DEFAULT_DISTURBANCE_RATIO", "MAX_CACHED_PATTERNS", "LiftedKalmanFilter", "fill_missing_history"]
 
@@ -128,7 +129,7 @@ class LiftedKalmanFilter:
 
     def __init__(
         self,
-        model: Any,
+        model: StateSpaceModel,
         process_noise: Any,
         measurement_noise: Any,
         *,
@@ -146,7 +147,7 @@ class LiftedKalmanFilter:
             raise KoopmpcError(f"mode must be 'time_varying' or 'steady_state', got {mode!r}")
         if riccati_method not in ("doubling", "scipy"):
             raise KoopmpcError(f"riccati_method must be 'doubling' or 'scipy', got {riccati_method!r}")
-        self.model = model
+        self.model: StateSpaceModel = model
         self._n, self._m, self._p = n, m, p
         self.rest_output: np.ndarray | None = None
         if rest_output is not None:
@@ -190,7 +191,7 @@ class LiftedKalmanFilter:
     @classmethod
     def from_data(
         cls,
-        model: Any,
+        model: LinearModel,
         data: Any,
         *,
         disturbance: DisturbanceModel | None = None,
@@ -419,7 +420,7 @@ class LiftedKalmanFilter:
             raise KoopmpcError(
                 f"model must have a lift method (a KoopmanModel with observables), got {type(self.model).__name__}"
             )
-        z0 = self.model.lift(y, u)
+        z0 = cast(LinearModel, self.model).lift(y, u)  # (checked above)
         if d0 is None and self._disturbance == "output":
             # the lift's reconstruction error of the current sample (zero for a delay model, whose
             # C reads y_t from z): a reduced model must not start with an output error it has not
