@@ -36,7 +36,7 @@ from koopmpc.estimation.augmented import DEFAULT_DISTURBANCE_RATIO, DisturbanceM
 from koopmpc.estimation.gains import MAX_CACHED_PATTERNS, PatternGains, SteadyStatePrior, correct_lost
 from koopmpc.estimation.gains import steady_state_prior as _solve_prior
 from koopmpc.estimation.gains import symmetric as _symmetric
-from koopmpc.estimation.startup import fill_missing_history, start_history
+from koopmpc.estimation.startup import checked_histories, fill_missing_history, start_history
 from koopmpc.estimation.startup import rest_output as _rest_output
 from koopmpc.protocols import LinearModel, StateSpaceModel
 
@@ -399,16 +399,7 @@ class LiftedKalmanFilter:
         -------
         ndarray, shape (n,)
         """
-        y = as_array(y_history, "y_history", ndim=(1, 2), allow_nan=True)
-        if y.ndim == 1:
-            y = y[None, :]
-        check_shape(y, (None, self._p), "y_history")
-        u = None
-        if u_history is not None:
-            u = as_array(u_history, "u_history", ndim=(1, 2))
-            if u.ndim == 1:
-                u = u[None, :]
-            check_shape(u, (None, self._m), "u_history")
+        y, u = checked_histories(y_history, u_history, self._p, self._m)
         fallback = None
         if not np.isfinite(y).any(axis=0).all():  # a channel lost in the whole history
             if fallback_output is not None:

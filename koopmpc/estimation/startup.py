@@ -11,13 +11,14 @@ history the plant's rest output, when known, or else the model's steady-state ou
 from __future__ import annotations
 
 import warnings
+from typing import Any
 
 import numpy as np
 
 from koopmpc._validation import as_array, check_shape
 from koopmpc.errors import KoopmpcError, NumericalWarning
 
-__all__ = ["fill_missing_history", "start_history", "steady_state"]
+__all__ = ["checked_histories", "fill_missing_history", "start_history", "steady_state"]
 
 
 def fill_missing_history(y_history: np.ndarray, fallback: np.ndarray | None = None) -> np.ndarray:
@@ -58,6 +59,21 @@ def fill_missing_history(y_history: np.ndarray, fallback: np.ndarray | None = No
             )
         out[:, empty] = np.asarray(fallback, dtype=float)[empty]
     return out
+
+
+def checked_histories(y_history: Any, u_history: Any, p: int, m: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """``y_history`` as ``(h, p)`` (NaN allowed) and ``u_history`` as ``(k, m)`` or None, checked (1-D: one row)."""
+    y = as_array(y_history, "y_history", ndim=(1, 2), allow_nan=True)
+    if y.ndim == 1:
+        y = y[None, :]
+    check_shape(y, (None, p), "y_history")
+    u = None
+    if u_history is not None:
+        u = as_array(u_history, "u_history", ndim=(1, 2))
+        if u.ndim == 1:
+            u = u[None, :]
+        check_shape(u, (None, m), "u_history")
+    return y, u
 
 
 def start_history(
