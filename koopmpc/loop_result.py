@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from koopmpc._loaders import loop_result_fields
 from koopmpc._validation import as_array, check_shape, positive_float, positive_int
 from koopmpc.errors import KoopmpcError
 from koopmpc.files import atomic_open, savez_atomic
@@ -187,8 +188,6 @@ class LoopResult:
             If the file is missing, unreadable or truncated, or a field is missing, unknown, or of
             the wrong type or shape (the message names the file and the field).
         """
-        from koopmpc._loaders import loop_result_fields
-
         return cls(**loop_result_fields(Path(path)))
 
     def to_csv(self, path: str | Path) -> Path:

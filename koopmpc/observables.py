@@ -15,6 +15,7 @@ element-wise (the paper's Fig. conv_mono); ``C`` selects ``y_t`` from ``z``
 
 from __future__ import annotations
 
+from math import comb
 from typing import Any
 
 import numpy as np
@@ -158,8 +159,6 @@ class Polynomial(Observable):
         return self._plans[q]
 
     def n_features(self, p: int, m: int) -> int:
-        from math import comb
-
         return comb(p + self.order, self.order) - 1
 
     def _input_window(self) -> int:

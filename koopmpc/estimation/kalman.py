@@ -36,6 +36,7 @@ from koopmpc.estimation.augmented import DEFAULT_DISTURBANCE_RATIO, DisturbanceM
 from koopmpc.estimation.gains import MAX_CACHED_PATTERNS, PatternGains, SteadyStatePrior, correct_lost
 from koopmpc.estimation.gains import steady_state_prior as _solve_prior
 from koopmpc.estimation.gains import symmetric as _symmetric
+from koopmpc.estimation.noise import estimate_measurement_noise, estimate_process_noise
 from koopmpc.estimation.startup import checked_histories, fill_missing_history, start_history
 from koopmpc.estimation.startup import rest_output as _rest_output
 from koopmpc.protocols import LinearModel, StateSpaceModel
@@ -205,8 +206,6 @@ class LiftedKalmanFilter:
         ``R`` from :func:`estimate_measurement_noise` (high-frequency content of each marker
         channel). Other arguments as in the constructor.
         """
-        from koopmpc.estimation.noise import estimate_measurement_noise, estimate_process_noise
-
         return cls(
             model,
             estimate_process_noise(model, data),
