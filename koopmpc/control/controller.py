@@ -22,18 +22,19 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from koopmpc._validation import as_array, check_shape, positive_float, positive_int, weight_matrix
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.mpc import MPC
-from koopmpc.errors import KoopmpcError, ModelFileError
+from koopmpc.errors import KoopmpcError, ModelFileError, NumericalWarning
 
-__all__ = ["ControllerStatus", "KoopmanController"]
+__all__ = ["ControllerStatus", "KoopmanController", "ModelCheck"]
 
 #: Output weight per mm^2 on every marker coordinate (1 mm anywhere costs the same).
 DEFAULT_Q_PER_MM2 = 1.0
@@ -53,6 +54,16 @@ DEFAULT_MARKER_NOISE_MM = 0.1
 #: Random-walk variance of the output disturbance per sample (mm^2): a new offset is followed
 #: within a few samples (a slow one competes with the raw-coordinate model's eigenvalue at 1).
 DEFAULT_DISTURBANCE_NOISE_MM2 = 0.1
+
+#: Largest share of the outputs' variance on ``data`` that the lift may leave unreconstructed before
+#: the controller stops estimating the lifted state from the measurements (``estimation="auto"``).
+#: The arm's full and balanced models: 0-0.5%; the paper's mode-power truncation: 10-42%
+#: (``docs/closed_loop.md``, "Reduced models").
+LIFT_UNEXPLAINED_MAX = 0.01
+#: Factor on the process noise in the internal-model estimation (the state follows the model).
+INTERNAL_MODEL_PROCESS_SCALE = 1e-8
+#: Factor on the default rate weight in the internal-model estimation (a slower loop).
+INTERNAL_MODEL_RATE_FACTOR = 10.0
 
 CONTROLLER_FORMAT = "koopmpc.KoopmanController"
 CONTROLLER_FORMAT_VERSION = 1
@@ -94,6 +105,29 @@ class ControllerStatus:
     n_lost: int
 
 
+@dataclass(frozen=True, slots=True)
+class ModelCheck:
+    """How the model was judged at construction, and the estimation chosen from it.
+
+    Attributes
+    ----------
+    unexplained_fraction : float or None
+        Share of the outputs' variance on ``data`` that ``model.lift`` cannot reconstruct
+        (:attr:`NoiseModel.unexplained_fraction`); None without ``data``/``noise``.
+    estimation : {"filter", "internal_model"}
+        ``"filter"``: the lifted state is estimated from the measurements (the model's residual
+        covariances). ``"internal_model"``: the state follows the model's own prediction from its
+        lifted start and only the output disturbance takes up the measurements (internal model
+        control), with a ten times heavier default rate weight.
+    message : str
+        Why (empty for the filter chosen on a consistent model).
+    """
+
+    unexplained_fraction: float | None
+    estimation: str
+    message: str = ""
+
+
 class KoopmanController:
     r"""Estimator + MPC + input map for a lab's loop, with the recipe that works on the arm as defaults.
 
@@ -128,6 +162,16 @@ class KoopmanController:
         Rate limit per sample (duty).
     marker_noise_mm : float
         Standard deviation of the measurement noise the filter assumes (output units).
+    noise : NoiseModel, optional
+        The model's covariances already estimated from ``data`` (:func:`~koopmpc.estimation.noise_model`);
+        used instead of ``data``.
+    estimation : {"auto", "filter", "internal_model"}
+        How the lifted state is estimated (see :class:`ModelCheck`). ``"auto"``: the filter,
+        unless the lift leaves more than :data:`LIFT_UNEXPLAINED_MAX` of the outputs' variance on
+        ``data`` unreconstructed; then the measurements cannot tell the model's state (what
+        they hold beyond ``C z`` is forced into it, and the loop runs away on the arm with the
+        paper's mode truncation), so the state follows the model (internal model control) and a
+        :class:`~koopmpc.errors.NumericalWarning` says so. :attr:`check` records the choice.
     offset_free : bool
         Estimate an output disturbance ``d`` (``y = C z + d``) and track ``y_ref - d``.
     disturbance_noise : float
@@ -170,6 +214,8 @@ class KoopmanController:
     horizon : int
     status : ControllerStatus or None
         Of the last :meth:`step`.
+    check : ModelCheck
+        The model's consistency with ``data`` and the estimation it led to.
 
     Examples
     --------
@@ -200,6 +246,8 @@ class KoopmanController:
         solver: Any = None,
         du_max: Any = None,
         marker_noise_mm: float = DEFAULT_MARKER_NOISE_MM,
+        noise: Any = None,
+        estimation: Literal["auto", "filter", "internal_model"] = "auto",
         offset_free: bool = True,
         disturbance_noise: float = DEFAULT_DISTURBANCE_NOISE_MM2,
         reconstruction_noise: bool = True,
@@ -228,15 +276,23 @@ class KoopmanController:
 
         # ------------------------------------------------ covariances (from the model's residuals)
         recon = np.zeros(p)
+        if estimation not in ("auto", "filter", "internal_model"):
+            raise KoopmpcError(f"estimation must be 'auto', 'filter' or 'internal_model', got {estimation!r}")
         if process_noise is None:
-            if data is None:
+            if noise is None and data is None:
                 raise KoopmpcError("data (a recording the model was not fitted on) is required unless "
-                                   "process_noise is given")
-            noise = noise_model(model, data)
+                                   "process_noise or noise is given")
+            noise = noise_model(model, data) if noise is None else noise
             process_noise = noise.process_noise
             recon = noise.reconstruction_variance if reconstruction_noise else recon
+        self.check = _model_check(noise, estimation)
+        internal = self.check.estimation == "internal_model"
+        if internal and estimation == "auto":
+            warnings.warn(self.check.message, NumericalWarning, stacklevel=2)
         Qw = weight_matrix(process_noise, n, "process_noise") * positive_float(process_noise_scale,
                                                                                "process_noise_scale")
+        if internal:
+            Qw = Qw * INTERNAL_MODEL_PROCESS_SCALE
         if measurement_noise is None:
             Rv = np.maximum(np.full(p, marker_noise_mm**2) + recon, 1e-8)
         else:
@@ -244,7 +300,7 @@ class KoopmanController:
         self._config: dict[str, Any] = {
             "horizon": self.horizon, "solver": solver if isinstance(solver, str) or solver is None else None,
             "marker_noise_mm": marker_noise_mm, "offset_free": bool(offset_free),
-            "disturbance_noise": float(disturbance_noise), "dt": self.dt,
+            "disturbance_noise": float(disturbance_noise), "dt": self.dt, "estimation": self.check.estimation,
             "mpc_options": {k: v for k, v in mpc_options.items() if _json_safe(v)},
         }
         self._arrays: dict[str, np.ndarray] = {"process_noise": Qw, "measurement_noise": np.asarray(Rv)}
@@ -257,7 +313,7 @@ class KoopmanController:
         # ------------------------------------------------ MPC
         Qy = DEFAULT_Q_PER_MM2 if Q is None else Q
         Ru = DEFAULT_R_PER_DUTY2 if R is None else R
-        Su = DEFAULT_S_PER_DUTY2 if S is None else S
+        Su = DEFAULT_S_PER_DUTY2 * (INTERNAL_MODEL_RATE_FACTOR if internal else 1.0) if S is None else S
         self.mpc = MPC(model, self.horizon, Qy, Ru, input_map=input_map, S=Su, du_max=du_max, solver=solver,
                        **mpc_options)
         self._arrays.update(Q=self.mpc.Q, R=self.mpc.R, S=self.mpc.S)
@@ -493,17 +549,38 @@ class KoopmanController:
             rest = None if rest is None else np.array([np.nan if v is None else v for v in rest], dtype=float)
         except (KeyError, TypeError, json.JSONDecodeError) as exc:
             raise ModelFileError(f"path {str(path)!r} holds an invalid controller: {exc}") from exc
-        return cls(model, input_map=input_map, horizon=config["horizon"], Q=arrays["Q"], R=arrays["R"],
+        # the stored covariances and weights are the ones in use (internal-model factors included)
+        ctrl = cls(model, input_map=input_map, horizon=config["horizon"], Q=arrays["Q"], R=arrays["R"],
                    S=arrays["S"], solver=config["solver"], du_max=arrays.get("du_max"),
                    marker_noise_mm=config["marker_noise_mm"], offset_free=config["offset_free"],
                    disturbance_noise=config["disturbance_noise"], process_noise=arrays["process_noise"],
                    measurement_noise=arrays["measurement_noise"], rest_output=rest, dt=config["dt"],
                    valve_play=config.get("valve_play", 0.0), play_deadband=config.get("play_deadband", 0.0),
-                   **config["mpc_options"])
+                   estimation="filter", **config["mpc_options"])
+        stored = str(config.get("estimation", "filter"))
+        ctrl.check = ModelCheck(None, stored, "" if stored == "filter" else "as saved")
+        ctrl._config["estimation"] = stored
+        return ctrl
 
     def __repr__(self) -> str:
         return (f"KoopmanController(n_lift={self.estimator.n_lift}, horizon={self.horizon}, "
                 f"offset_free={self._config['offset_free']}, solver={self.mpc.backend.name!r})")
+
+
+def _model_check(noise: Any, estimation: str) -> ModelCheck:
+    """The :class:`ModelCheck` of a model from its noise model (None: covariances given by hand)."""
+    frac = None if noise is None else float(noise.unexplained_fraction)
+    if estimation == "filter":
+        return ModelCheck(frac, "filter")
+    if estimation == "internal_model":
+        return ModelCheck(frac, "internal_model", "internal-model estimation requested")
+    if frac is not None and frac > LIFT_UNEXPLAINED_MAX:
+        return ModelCheck(frac, "internal_model", (
+            f"the model's lift leaves {100 * frac:.1f}% of the outputs' variance on data unreconstructed "
+            f"(> {100 * LIFT_UNEXPLAINED_MAX:g}%): its state cannot be estimated from the measurements, so it "
+            "follows the model's prediction and only the output disturbance is estimated (internal model "
+            "control, rate weight x10; docs/closed_loop.md)"))
+    return ModelCheck(frac, "filter")
 
 
 def _json_safe(value: Any) -> bool:

@@ -157,11 +157,27 @@ class NoiseModel:
         model, whose ``C`` selects ``y_t``; several mm^2 for the arm's modal reductions).
     reconstruction_rms_mm : float
         RMS over channels and samples of that error, mean included (for reports).
+    output_variance : float
+        Mean over channels of the measurements' variance on the same samples (output units
+        squared; 0 when not estimated).
+
+    Notes
+    -----
+    :attr:`unexplained_fraction` is ``reconstruction_rms_mm^2 / output_variance``: the share
+    of the markers' motion on the data that the lifted state cannot represent. A full delay
+    model has 0; balanced truncation of the arm's 10-delay model 0.04% (16 states) to 0.5%
+    (7 states); the paper's mode-power truncation 10-42% (35 to 7 modes).
     """
 
     process_noise: np.ndarray
     reconstruction_variance: np.ndarray
     reconstruction_rms_mm: float = 0.0
+    output_variance: float = 0.0
+
+    @property
+    def unexplained_fraction(self) -> float:
+        """Share of the output variance the lift cannot reconstruct (0 when ``output_variance`` is 0)."""
+        return self.reconstruction_rms_mm**2 / self.output_variance if self.output_variance > 0 else 0.0
 
 
 def noise_model(model: Any, data: Dataset) -> NoiseModel:
@@ -183,15 +199,20 @@ def noise_model(model: Any, data: Dataset) -> NoiseModel:
         raise KoopmpcError("model must have observables (to lift data), got none")
     Q = estimate_process_noise(model, data)
     C = np.asarray(model.C)
-    total, total_sq, count = np.zeros(C.shape[0]), np.zeros(C.shape[0]), 0
+    p = C.shape[0]
+    total, total_sq, count = np.zeros(p), np.zeros(p), 0
+    y_sum, y_sq = np.zeros(p), np.zeros(p)
     for chunk in obs.snapshot_chunks(data):
         E = chunk.Y - chunk.Z @ C.T
         total += E.sum(axis=0)
         total_sq += (E**2).sum(axis=0)
         count += E.shape[0]
+        y_sum += chunk.Y.sum(axis=0)
+        y_sq += (chunk.Y**2).sum(axis=0)
     if count == 0:
         raise KoopmpcError("data holds no complete snapshot pair to estimate the reconstruction error from")
     mean = total / count
     var = np.maximum(total_sq / count - mean**2, 0.0)
+    y_var = float(np.mean(np.maximum(y_sq / count - (y_sum / count) ** 2, 0.0)))
     return NoiseModel(process_noise=Q, reconstruction_variance=var,
-                      reconstruction_rms_mm=float(np.sqrt(np.mean(total_sq / count))))
+                      reconstruction_rms_mm=float(np.sqrt(np.mean(total_sq / count))), output_variance=y_var)
