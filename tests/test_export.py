@@ -234,6 +234,21 @@ def test_no_compiler_fails_loudly(monkeypatch, linear):
         load_c(linear[3])
 
 
+def test_kqp_backend_runs_without_importing_export():
+    """The "kqp" backend and its C source live under koopmpc.control (below export in the layers)."""
+    import sys
+
+    code = ("import sys, numpy as np\n"
+            "from koopmpc.control.qp import make_solver\n"
+            "s = make_solver('kqp'); s.setup(np.eye(2), None, -np.ones(2), np.ones(2))\n"
+            "x, info = s.solve(np.array([-3.0, 0.5]))\n"
+            "assert info.success and np.allclose(x, [1.0, -0.5]), (x, info)\n"
+            "bad = [m for m in sys.modules if m.startswith('koopmpc.export')]\n"
+            "assert not bad, bad\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
 def test_unsupported_controllers_are_refused(tmp_path):
     _, _, model = _linear_system()
     ctrl = _linear_controller(model)

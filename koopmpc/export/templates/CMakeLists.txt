@@ -1,6 +1,7 @@
 # The exported koopmpc controller as a static library (kmpc) and an example loop.
 #   cmake -S . -B build && cmake --build build          double precision
 #   cmake -S . -B build -DKMPC_FLOAT=ON                  single precision
+#   cmake -S . -B build -DKMPC_NATIVE=ON                 -march=native (this machine only)
 cmake_minimum_required(VERSION 3.10)
 project(kmpc C)
 set(CMAKE_C_STANDARD 99)
@@ -14,6 +15,11 @@ add_library(kmpc STATIC kmpc.c kqp.c kmpc_data.c)
 target_include_directories(kmpc PUBLIC ${CMAKE_CURRENT_SOURCE_DIR})
 if(KMPC_FLOAT)
   target_compile_definitions(kmpc PUBLIC KOOPMPC_FLOAT)
+endif()
+option(KMPC_NATIVE "this machine's own instruction set (-march=native: not portable)" OFF)
+if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
+  # -O3 (Release): the matrix-vector loops vectorise; fused multiply-adds where the target has them
+  target_compile_options(kmpc PRIVATE -ffp-contract=fast $<$<BOOL:${KMPC_NATIVE}>:-march=native>)
 endif()
 find_library(MATH_LIBRARY m)
 if(MATH_LIBRARY)

@@ -1,9 +1,15 @@
 # Build the exported koopmpc controller: a static library libkmpc.a and the example loop.
 #   make                  double precision
 #   make FLOAT=1          single precision (kmpc_real = float)
-#   make CFLAGS="-O3 -mcpu=cortex-a72"   e.g. for a Raspberry Pi 4
+#   make NATIVE=1         for this machine's own instruction set (-march=native: not portable)
+#   make CFLAGS="-std=c99 -O3 -ffp-contract=fast -mcpu=cortex-a72"   e.g. for a Raspberry Pi 4
+# -O3: GCC vectorises the matrix-vector loops only from -O3 (at -O2 the step is about 1.8x slower);
+# -ffp-contract=fast: fused multiply-adds where the target has them (aarch64), rounding within an ulp
 CC ?= cc
-CFLAGS ?= -std=c99 -O3 -Wall -Wextra
+CFLAGS ?= -std=c99 -O3 -ffp-contract=fast -Wall -Wextra
+ifeq ($(NATIVE),1)
+CFLAGS += -march=native
+endif
 ifeq ($(FLOAT),1)
 CPPFLAGS += -DKOOPMPC_FLOAT
 endif
