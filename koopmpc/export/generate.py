@@ -8,8 +8,9 @@ that belongs to one controller is precomputed here and written to ``kmpc_data.h`
   the rest output and the model's steady-state output map for channels never seen;
 * the filter: ``x+ = F x + G u`` split into exact copies (the delay shift and the constant
   disturbance, no arithmetic: runs of consecutive entries, one ``memcpy`` each) and dense rows
-  (the ``p`` identified rows of a delay model), the measurement map ``H = [C, I]`` on its
-  nonzero columns, the full gain ``K = P H' S^-1`` and ``S^-1 = (H P H' + R)^-1``, from which
+  (the ``p`` identified rows of a delay model), the measurement map ``H = [C, I]`` as additions
+  for its unit columns (the disturbance; all of a delay model's ``C = [I 0]``) and dense on its
+  other nonzero columns, the full gain ``K = P H' S^-1`` and ``S^-1 = (H P H' + R)^-1``, from which
   the exact gain of any pattern of lost markers follows with a Cholesky factorisation of the
   lost entries' block of ``S^-1`` (``kmpc.c``);
 * the MPC: the unconstrained minimiser of the condensed QP, ``-H^-1 q``, as one matrix
@@ -133,7 +134,12 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
     copy_dst = np.flatnonzero(copy)
     copy_src = F[copy_dst].argmax(axis=1)
     dense = np.flatnonzero(~copy)
-    h_cols = np.flatnonzero(H.any(axis=0))
+    # measurement: columns of H that add one state to one output (the disturbance's identity; a delay
+    # model's C = [I 0]) exactly, as additions; the other nonzero columns dense
+    h_unit = ((H != 0).sum(axis=0) == 1) & (H.max(axis=0) == 1.0) & (H.min(axis=0) == 0.0)
+    h_unit_cols = np.flatnonzero(h_unit)
+    h_unit_rows = H[:, h_unit_cols].argmax(axis=0) if h_unit_cols.size else np.zeros(0, int)
+    h_cols = np.flatnonzero(H.any(axis=0) & ~h_unit)
     f_cols = np.flatnonzero(F[dense].any(axis=0))
     # the copies as runs of consecutive entries (the delay shift is a few blocks: one memmove each)
     breaks = np.flatnonzero((np.diff(copy_dst) != 1) | (np.diff(copy_src) != 1)) + 1
@@ -168,6 +174,7 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "NBASE": (lift["n_delays"] + 1) * p + lift["input_delays"] * mb,
         "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
         "NCOPY": int(copy_dst.size), "NCOPYRUNS": int(run_start.size), "NHCOLS": int(h_cols.size),
+        "NHUNIT": int(h_unit_cols.size),
         "NFCOLS": int(f_cols.size), "F_CONTIGUOUS": int(f_contiguous),
         "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc),
         "PLAY": int(play > 0), "PREVIEW": int(bool(preview)),
@@ -178,6 +185,7 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "copy_len": (integer, run_len), "F_rows": (integer, dense),
         "F_cols": (integer, f_cols), "F_dense": (real, F[np.ix_(dense, f_cols)].T), "G_dense": (real, G[dense].T),
         "H_cols": (integer, h_cols), "H_dense": (real, H[:, h_cols].T),
+        "H_unit_cols": (integer, h_unit_cols), "H_unit_rows": (integer, h_unit_rows),
         "K": (real, K.T), "Sinv": (real, Sinv),
         "steady_gain": (real, steady), "rest_output": (real, np.nan_to_num(rest, nan=0.0)),
         "rest_known": (integer, np.isfinite(rest).astype(int)),

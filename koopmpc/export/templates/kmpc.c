@@ -128,10 +128,12 @@ static int filter_correct(kmpc_t *c, const kmpc_real *y)
 {
     int i, j, k, ns = 0, nl = 0;
     kmpc_real *e = c->e;
-    /* e = y - H x over the columns of H that are not zero */
+    /* e = y - H x: the dense columns of H, then its unit columns as additions (the disturbance, a
+     * delay model's C = [I 0]) */
     for (i = 0; i < KMPC_P; ++i) c->w[i] = 0;
     for (j = 0; j < KMPC_NHCOLS; ++j) c->xn[j] = c->x[kmpc_H_cols[j]]; /* xn: scratch here */
     gemv_cols(kmpc_H_dense, KMPC_P, KMPC_NHCOLS, c->xn, c->w);
+    for (j = 0; j < KMPC_NHUNIT; ++j) c->w[kmpc_H_unit_rows[j]] += c->x[kmpc_H_unit_cols[j]];
     for (i = 0; i < KMPC_P; ++i) {
         if (!kmpc_finite(y[i])) {
             e[i] = 0;
@@ -244,6 +246,8 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
     for (k = 0; k < KMPC_NHCOLS; ++k)
         if (kmpc_H_cols[k] < KMPC_N)
             for (j = 0; j < KMPC_P; ++j) c->x[KMPC_N + j] -= kmpc_H_dense[(size_t)k * KMPC_P + j] * c->x[kmpc_H_cols[k]];
+    for (k = 0; k < KMPC_NHUNIT; ++k)
+        if (kmpc_H_unit_cols[k] < KMPC_N) c->x[KMPC_N + kmpc_H_unit_rows[k]] -= c->x[kmpc_H_unit_cols[k]];
 #endif
     memcpy(c->u_prev, u_held, sizeof(c->u_prev));
     memcpy(c->cmd, u_held, sizeof(c->cmd));
