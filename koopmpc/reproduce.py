@@ -37,6 +37,7 @@ from koopmpc.experiments.poses import run_pose_study
 from koopmpc.experiments.reconstruction import run_reconstruction
 from koopmpc.experiments.reduction_study import run_reduction_spectrum, run_tradeoff
 from koopmpc.experiments.selection_study import run_selection_study
+from koopmpc.experiments.text import format_number as _fmt
 from koopmpc.files import write_bytes_atomic, write_text_atomic
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays
@@ -247,10 +248,6 @@ def _sweep_cases(rows: list[dict[str, Any]]) -> list[tuple[str, int]]:
     return sorted({(r["family"], r["size"]) for r in rows})
 
 
-def _fmt(x: Any) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.3g}"
-
-
 def _step_model(ctx: StudyContext) -> None:
     c = ctx.config
     with warnings.catch_warnings():
@@ -325,9 +322,7 @@ def _step_closed_loop(ctx: StudyContext) -> None:
 
 
 def _step_selection(ctx: StudyContext) -> None:
-    result = run_selection_study(ctx)
-    ctx.summary["selection"] = result["summary"]
-    ctx.report.append(result["report"])
+    ctx.add(run_selection_study(ctx))
 
 
 def _step_reduction_tradeoff(ctx: StudyContext) -> None:

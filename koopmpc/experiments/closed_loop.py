@@ -181,10 +181,6 @@ def _metrics(err: np.ndarray, dt: float, window_s: float = STEADY_WINDOW_S) -> t
     return float(err[0]), float(np.sqrt(np.nanmean(err[-k:] ** 2))), rms
 
 
-def _bound_violations(u: np.ndarray, valves: np.ndarray, im: InputMap) -> int:
-    return count_bound_violations(u, valves, im)
-
-
 def _target(pose: Any) -> tuple[np.ndarray, str]:
     y_ref = getattr(pose, "y_ref", pose)
     return as_array(y_ref, "pose", ndim=(1, 2)), str(getattr(pose, "name", "pose"))
@@ -192,10 +188,6 @@ def _target(pose: Any) -> tuple[np.ndarray, str]:
 
 def _mean_abs_du(u: np.ndarray) -> float:
     return float(np.mean(np.abs(np.diff(u, axis=0)))) if u.shape[0] > 1 else 0.0
-
-
-def _error(Y: np.ndarray, y_ref: np.ndarray) -> np.ndarray:
-    return pose_error_mm(Y, y_ref)
 
 
 def run_pose_controller(
@@ -257,7 +249,7 @@ def _from_loop(res: LoopResult, name: str, pose: str, arm: str, model: str, n_li
         name=name, pose=pose, arm=arm, model=model, n_lift=n_lift, t=res.t, y=res.y,
         y_true=res.y_true if res.y_true is not None else res.y, u=res.u, y_ref=res.y_ref, error_mm=err,
         start_error_mm=start, steady_state_error_mm=ss, rms_error_mm=rms, mean_abs_du=_mean_abs_du(res.u),
-        bound_violations=_bound_violations(res.u, res.valves, im),
+        bound_violations=count_bound_violations(res.u, res.valves, im),
         step_time_ms={"median": float(np.median(times)), "p95": float(np.percentile(times, 95)),
                       "max": float(np.max(times))},
         n_fallbacks=sum(1 for s in res.status if getattr(s, "fallback", None) is not None),
@@ -308,13 +300,13 @@ def replay_open_loop(
     k0 = warm.shape[0]
     y = res.y[k0:]
     y_true = (res.y_true if res.y_true is not None else res.y)[k0:]
-    err = _error(y_true, y_ref)
+    err = pose_error_mm(y_true, y_ref)
     start, ss, rms = _metrics(err, res.dt)
     return ClosedLoopRun(
         name=name, pose=pose_name, arm=getattr(arm, "label", "arm"), model=model_label, n_lift=n_lift,
         t=np.arange(y.shape[0]) * res.dt, y=y, y_true=y_true, u=res.u[k0:], y_ref=y_ref, error_mm=err,
         start_error_mm=start, steady_state_error_mm=ss, rms_error_mm=rms, mean_abs_du=_mean_abs_du(U),
-        bound_violations=_bound_violations(res.u[k0:], res.valves[k0:], im),
+        bound_violations=count_bound_violations(res.u[k0:], res.valves[k0:], im),
     )
 
 

@@ -19,7 +19,10 @@ from koopmpc.control.controller import (
 from koopmpc.control.input_map import InputMap
 from koopmpc.experiments.closed_loop import ClosedLoopRun
 from koopmpc.experiments.context import ClosedLoopByModel, StudyContext, StudySection
-from koopmpc.experiments.poses import STEADY_WINDOW_S, model_label, write_rows_csv
+from koopmpc.experiments.lqr_poses import STEADY_WINDOW_S
+from koopmpc.experiments.model_keys import model_display_name
+from koopmpc.experiments.poses_report import write_rows_csv
+from koopmpc.experiments.text import format_number
 from koopmpc.files import write_json_atomic
 from koopmpc.plotting._common import pyplot, save_figure
 from koopmpc.plotting.animation import animate_runs
@@ -35,11 +38,7 @@ TARGET_STEP_MS = 1.0
 
 
 def _fmt(x: Any, digits: int = 1) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{digits}f}"
-
-
-def _model_name(key: str, n_lift: int) -> str:
-    return f"{model_label(key)} (n={n_lift})"
+    return format_number(x, digits, fixed=True)
 
 
 def _pick(runs: Sequence[ClosedLoopRun], name: str, arm: str, pose: str, key: str) -> ClosedLoopRun | None:
@@ -195,7 +194,8 @@ def _figures(ctx: StudyContext, out: Path, poses: Mapping[str, Any], keys: Seque
         r = next((x for x in runs if (x.name, x.arm, x.pose, x.model) == ("closed_loop_mpc", arm, p, k)), None)
         if r is not None:
             path = plot_control_run(r, out / f"closed_loop_{p}_{k}_{arm}_3d.png", r.y_ref,
-                                    title=f"closed-loop MPC + Kalman filter, {p} pose, {_model_name(k, r.n_lift)}, "
+                                    title=f"closed-loop MPC + Kalman filter, {p} pose, "
+                                          f"{model_display_name(k, r.n_lift)}, "
                                           f"{arm} arm", input_bounds=InputMap.valves())
             figures[f"run_{p}"] = ctx.figure(f"closed_loop_run_{p}", path)
     trun = tracking["runs"]
@@ -373,7 +373,7 @@ def _report(
             def cell(label: str, k: str = k, e: Mapping[str, Any] = e) -> str:
                 return f"{_fmt(e[label].get(k))} / {_fmt(e[label + '_rms'].get(k))}"
 
-            lines.append(f"| {p} | {_model_name(k, n_lift.get(k, 0))} | {cell('open_loop_lqr_replayed')} | "
+            lines.append(f"| {p} | {model_display_name(k, n_lift.get(k, 0))} | {cell('open_loop_lqr_replayed')} | "
                          f"{cell('closed_loop_mpc')} | {cell('mismatch_open_loop_lqr')} | "
                          f"{cell('mismatch_closed_loop_mpc')} |")
     lines.append("")
@@ -435,7 +435,7 @@ def _report(
     lines += ["### Cost per sample (filter update + MPC step; the sample is 33.3 ms)\n",
               "| model | median (us) | worst p95 (us) | max (us) | solver fallbacks |", "|---|---|---|---|---|"]
     for k, v in by_model.items():
-        lines.append(f"| {_model_name(k, v['n_lift'])} | {v['step_us']:.0f} | {v['step_p95_us']:.0f} | "
+        lines.append(f"| {model_display_name(k, v['n_lift'])} | {v['step_us']:.0f} | {v['step_p95_us']:.0f} | "
                      f"{v['step_max_us']:.0f} | {v['fallbacks']} |")
     lines.append("")
     return "\n".join(lines)

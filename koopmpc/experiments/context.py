@@ -33,6 +33,7 @@ from koopmpc.experiments.lqr_poses import PoseRun
 from koopmpc.experiments.pose_selection import TargetPose
 from koopmpc.model import KoopmanModel
 from koopmpc.parallel import Executor
+from koopmpc.protocols import Plant
 
 __all__ = [
     "ARM_SEED_OFFSET",
@@ -113,7 +114,7 @@ class OpenLoopPoses:
     """
 
     poses: dict[str, TargetPose]
-    arm: Callable[[], Any]
+    arm: Callable[[], Plant]
     lqr: LQRSettings
     plans: dict[str, dict[str, np.ndarray]]
     runs: dict[str, dict[str, PoseRun]]

@@ -77,6 +77,7 @@ from koopmpc.files import write_text_atomic
 from koopmpc.parallel import run_tasks
 from koopmpc.plants.arm_spec import ArmSpec
 from koopmpc.plotting.control import plot_control_run, plot_error_curves
+from koopmpc.protocols import Plant
 
 __all__ = [
     "ARM_SEED_OFFSET",
@@ -146,7 +147,7 @@ def _rest_markers(plant: Any) -> np.ndarray:
     return y if true is None else np.asarray(true, dtype=float)
 
 
-def run_pose_study(ctx: StudyContext, *, arm: Callable[[], Any] | None = None) -> tuple[StudySection, OpenLoopPoses]:
+def run_pose_study(ctx: StudyContext, *, arm: Callable[[], Plant] | None = None) -> tuple[StudySection, OpenLoopPoses]:
     """The pose experiments of the reproduction (step 5 of :mod:`koopmpc.reproduce`).
 
     Uses ``ctx.config`` (``mode_counts``, ``control_seconds``, ``seed``, ``quick_mode``,

@@ -33,6 +33,7 @@ from koopmpc.experiments.closed_loop import arm_controller, run_open_loop_lqr, r
 from koopmpc.experiments.context import ARM_SEED_OFFSET, ClosedLoopByModel, ReducedModels, StudyContext, StudySection
 from koopmpc.experiments.observables_study import add_marker_noise
 from koopmpc.experiments.pose_selection import choose_poses
+from koopmpc.experiments.text import format_number as _fmt
 from koopmpc.files import write_text_atomic
 from koopmpc.fit import fit_hdmd
 from koopmpc.observables import Delays
@@ -169,10 +170,6 @@ def run_reduction_spectrum(ctx: StudyContext, spec: Spectrum) -> tuple[StudySect
     summary = {"one_step": table, "affine_power_ranking": affine, "best_method": BEST_METHOD, "runtime_s": elapsed}
     report = _spectrum_report(table, affine, sizes, figs, full_err.rmse, elapsed)
     return StudySection(report=report, summary={"reduction": summary}), reduction
-
-
-def _fmt(x: Any, digits: int = 3) -> str:
-    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else f"{x:.{digits}g}"
 
 
 def _spectrum_report(table: Mapping[str, Any], affine: Mapping[str, Any], sizes: Sequence[int],

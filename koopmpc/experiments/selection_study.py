@@ -19,6 +19,8 @@ from typing import Any
 
 from koopmpc.data import Dataset
 from koopmpc.errors import NumericalWarning
+from koopmpc.experiments.context import StudyContext, StudySection
+from koopmpc.experiments.text import format_number
 from koopmpc.observables import Delays
 from koopmpc.plotting.selection import plot_prediction_errors, plot_selection
 from koopmpc.prediction import range_of_outputs
@@ -45,18 +47,18 @@ def study_candidates(train: Dataset, *, quick: bool = False) -> list[Any]:
     return candidate_grid(liftings, ridge, (None, *STUDY_RCOND))
 
 
-def run_selection_study(ctx: Any) -> dict[str, Any]:
+def run_selection_study(ctx: StudyContext) -> StudySection:
     """The reproduction step: select on ``ctx.data["train"]``, compare with ``ctx.models["full"]`` on verify.
 
     Returns
     -------
-    dict
-        ``{"summary": {...}, "report": markdown}``; writes ``selection.json``, ``selection.csv``,
+    StudySection
+        ``summary``: ``{"selection": {...}}``; the report section. Writes ``selection.json``, ``selection.csv``,
         ``selected_model.npz``, ``selection_scores.png`` and ``prediction_vs_horizon.png``.
     """
     train, verify = ctx.data["train"], ctx.data["verify"]
     paper = ctx.models["full"]
-    quick = bool(getattr(ctx.config, "quick_mode", False))
+    quick = bool(ctx.config.quick_mode)
     cands = study_candidates(train, quick=quick)
     t0 = time.perf_counter()
     with warnings.catch_warnings():
@@ -88,13 +90,11 @@ def run_selection_study(ctx: Any) -> dict[str, Any]:
                                 "paper": paper.one_step_errors(verify).rms},
         "files": {k: str(v.name) for k, v in paths.items()},
     }
-    return {"summary": summary, "report": _report(ctx, summary, result, paths, fig)}
+    return StudySection(report=_report(ctx, summary, result, paths, fig), summary={"selection": summary})
 
 
-def _report(ctx: Any, s: dict[str, Any], result: SelectionResult, paths: dict[str, Any], fig: Any) -> str:
-    def f(x: Any) -> str:
-        return "n/a" if x is None else f"{x:.3g}"
-
+def _report(ctx: StudyContext, s: dict[str, Any], result: SelectionResult, paths: dict[str, Any], fig: Any) -> str:
+    f = format_number
     rows = [
         "| model | lifted states | CV score (train) | RMSE at 1 s (mm) | RMSE at 1 s / range | "
         "error over 1..30 steps / range | paper's one-step e_RMS |",

@@ -19,7 +19,7 @@ Constructing a plant imports MuJoCo (the ``sim`` extra); importing this module d
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, cast
 
 import numpy as np
@@ -78,6 +78,11 @@ class PushedArm:
     def __getattr__(self, name: str) -> Any:
         return getattr(self._arm, name)
 
+    @property
+    def dt(self) -> float:
+        """Sample period of the arm (s)."""
+        return self._arm.dt
+
     def reset(self, *args: Any, **kwargs: Any) -> np.ndarray:
         """Reset the arm and the push's clock."""
         self._k = 0
@@ -92,7 +97,7 @@ class PushedArm:
         return self._arm.step(u)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class ArmSpec:
     """Picklable recipe of a simulated arm: calling it returns a fresh plant.
 
@@ -132,6 +137,11 @@ class ArmSpec:
     muscle_gain_factor: float | None = None
     push: Push | None = None
     overrides: tuple[tuple[str, float], ...] = ()
+
+    def __repr__(self) -> str:
+        """The fields that differ from the defaults, e.g. ``ArmSpec(seed=101, dropout=0.0)``."""
+        changed = (f"{f.name}={getattr(self, f.name)!r}" for f in fields(self) if getattr(self, f.name) != f.default)
+        return f"{type(self).__name__}({', '.join(changed)})"
 
     @classmethod
     def mismatched(cls, seed: int = 0, **kwargs: Any) -> ArmSpec:
