@@ -5,7 +5,10 @@
 * a steady-state :class:`~koopmpc.estimation.LiftedKalmanFilter` whose covariances come from
   the model's residuals on a recording it was not fitted on (:func:`~koopmpc.estimation.noise_model`),
   with an output disturbance ``y = C z + d`` for offset-free control and a start from rest
-  for markers lost since the beginning;
+  for markers lost since the beginning; unless the model's lift cannot reconstruct the
+  measurements on that recording (:class:`ModelCheck`): then the state follows the model and
+  only the disturbance is estimated (internal model control; ``docs/closed_loop.md``, "Reduced
+  models");
 * :class:`~koopmpc.control.MPC` on the condensed QP, with weights in physical units (per mm^2
   of marker error, per duty^2 of command and of command change), tracking ``y_ref - d``, with
   an optional reference preview (Korda and Mezic 2018: the target along the horizon);
