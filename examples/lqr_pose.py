@@ -53,9 +53,7 @@ def run(args: argparse.Namespace) -> None:
         models = {"full": full} | {str(n): reduce(full, n, train, spectrum=spec) for n in modes}
 
     arm_factory = ArmSpec(seed=args.seed + 101, marker_noise_mm=0.1, dropout=0.0)
-    rest = arm_factory()
-    rest.reset()
-    poses = choose_poses(verify, seed=args.seed, rest_y=rest.markers_mm)
+    poses = choose_poses(verify, seed=args.seed, rest_y=arm_factory.rest_markers_mm())
     for name, pose in poses.items():
         print(f"{name} pose: {pose.how}\n")
 

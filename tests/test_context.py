@@ -51,3 +51,16 @@ def test_arm_spec_with_a_push_pickles_and_keeps_the_plant_defaults():
     assert ArmSpec.mismatched(overrides=(("creep", 0.0),)).parameters().creep == 0.0
     assert repr(ArmSpec(seed=101, dropout=0.0)) == "ArmSpec(seed=101, dropout=0.0)"
     assert eval(repr(spec), {"ArmSpec": ArmSpec, "Push": Push, "inf": np.inf}) == spec  # the constructor call
+
+
+@pytest.mark.sim
+def test_rest_markers_are_the_true_markers_of_the_reset_arm():
+    from koopmpc.plants import HelicalArm
+
+    arm = HelicalArm(seed=3, marker_noise_mm=0.0)
+    arm.reset()
+    rest = ArmSpec(seed=3, marker_noise_mm=0.5, dropout=0.5).rest_markers_mm()  # true markers: no noise, none lost
+    np.testing.assert_array_equal(rest, arm.markers_mm)
+    assert rest.shape == (45,) and np.all(np.isfinite(rest))
+    pushed = ArmSpec(seed=3, push=Push((0.3, 0.0, 0.0), 0.0)).rest_markers_mm()  # a reset clears the push
+    np.testing.assert_array_equal(pushed, rest)

@@ -57,9 +57,7 @@ def run_control_command(args: argparse.Namespace) -> int:
             raise KoopmpcError("--controller mpc needs --data (a recording the model was not fitted on, for the "
                                "filter's noise)")
         arm = ArmSpec(seed=args.seed)
-        probe = arm()
-        probe.reset()
-        ctrl = arm_controller(model, Dataset.load(args.data), rest_output=probe.markers_mm)
+        ctrl = arm_controller(model, Dataset.load(args.data), rest_output=arm.rest_markers_mm())
         run = run_pose_controller(ctrl, arm, y_ref, args.seconds)
         summary = {"controller": "closed loop: KoopmanController (lifted Kalman filter + MPC)",
                    "steady_state_error_mm": run.steady_state_error_mm, "rms_error_mm": run.rms_error_mm,

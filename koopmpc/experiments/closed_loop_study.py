@@ -321,9 +321,7 @@ def run_closed_loop_study(
     arm_seed = ctx.arm_seed
     nominal = ArmSpec(seed=arm_seed, marker_noise_mm=noise_mm)
     mismatched = ArmSpec.mismatched(seed=arm_seed, marker_noise_mm=noise_mm)
-    rest_probe = nominal()
-    rest_probe.reset()
-    rest_y = np.asarray(rest_probe.markers_mm, dtype=float)
+    rest_y = nominal.rest_markers_mm()
 
     if open_loop is not None:
         poses, lqr_R, plans_all = open_loop.poses, float(open_loop.lqr.R_per_duty2), open_loop.plans

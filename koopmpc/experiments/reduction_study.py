@@ -371,9 +371,7 @@ def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, 
     nominal = ArmSpec(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
     mismatched = ArmSpec.mismatched(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm,
                                     dropout=DEFAULT_DROPOUT)
-    probe = nominal()
-    probe.reset()
-    rest_y = np.asarray(probe.markers_mm, dtype=float)
+    rest_y = nominal.rest_markers_mm()
     poses = choose_poses(verify, seed=seed, rest_y=rest_y)
     rows = []
     for key, model in models.items():

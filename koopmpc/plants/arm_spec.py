@@ -166,6 +166,12 @@ class ArmSpec:
         changes.update(dict(self.overrides))
         return ArmParameters(**changes)
 
+    def rest_markers_mm(self) -> np.ndarray:
+        """The true (noise-free) markers of a fresh arm of this spec after its reset, shape (45,), mm."""
+        arm = self()
+        arm.reset()
+        return np.array(arm.markers_mm, dtype=float)
+
     def __call__(self) -> HelicalArm | PushedArm:
         arm = HelicalArm(seed=self.seed, marker_noise_mm=self.marker_noise_mm, dropout=self.dropout,
                          params=self.parameters())
