@@ -175,6 +175,9 @@ class KoopmanController:
         they hold beyond ``C z`` is forced into it, and the loop runs away on the arm with the
         paper's mode truncation), so the state follows the model (internal model control) and a
         :class:`~koopmpc.errors.NumericalWarning` says so. :attr:`check` records the choice.
+        Forcing ``"internal_model"`` on a model that reconstructs the outputs well needs a
+        slower ``disturbance_noise`` (on the arm, balanced truncation to 16 states runs away
+        with the default and settles with 1e-3 of its measurement noise).
     offset_free : bool
         Estimate an output disturbance ``d`` (``y = C z + d``) and track ``y_ref - d``.
     disturbance_noise : float
