@@ -9,7 +9,8 @@ controller is :class:`koopmpc.control.KoopmanController` with the library's defa
 noise model estimated on the verification half (``KoopmanController(model, verify, ...)``),
 horizon N = 30, valves in [0.3, 0.85]; the plant is the model itself, driven by process noise
 drawn from that noise model's covariance, with 0.1 mm marker noise and 10% lost markers. The
-data set is read from ``$KOOPMPC_DATA_CACHE`` (default ``cache/``) and simulated once if missing.
+data set is read from ``$KOOPMPC_DATA_CACHE`` (default ``cache/``) and simulated once if missing
+(``--quick``: 4 minutes of data instead of 30, fewer steps).
 
 Stress cases (``stress n=...``): the synthetic models of ``bench_mpc.py``. Their reduced-size
 model is a random normal ``A`` scaled to spectral radius 0.98: its eigenvalues fill the disc,
@@ -104,8 +105,9 @@ def _held(model: KoopmanModel, z: np.ndarray, u: Any, steps: int) -> tuple[np.nd
     return Z[-1], Z[-h:] @ model.C.T
 
 
-def arm_cases() -> list[Case]:
-    """The arm's 10-delay model and its 35-state balanced truncation (see the module docstring)."""
+def arm_cases(duration_s: float = 1800.0) -> list[Case]:
+    """The arm's 10-delay model and its 35-state balanced truncation (see the module docstring), fitted on
+    the training half of ``duration_s`` seconds of simulated data (the paper's 1800)."""
     from koopmpc.datasets import paper_dataset
     from koopmpc.estimation import noise_model
     from koopmpc.experiments.observables_study import add_marker_noise
@@ -113,7 +115,7 @@ def arm_cases() -> list[Case]:
     from koopmpc.spectral import reduce
 
     cache = os.environ.get("KOOPMPC_DATA_CACHE", "cache")
-    data = paper_dataset(1800.0, marker_noise_mm=0.0, seed=0, cache_dir=cache, progress=True)
+    data = paper_dataset(duration_s, marker_noise_mm=0.0, seed=0, cache_dir=cache, progress=True)
     tr, ve = data.split(0.5, per_episode=True)
     train, verify = add_marker_noise(tr, 0.1, seed=1), add_marker_noise(ve, 0.1, seed=2)
     with warnings.catch_warnings():
@@ -242,7 +244,8 @@ def _stats(t: np.ndarray) -> dict:
 
 
 def run(quick: bool = False) -> list[dict]:
-    """Measure the arm's and the stress models at both schedules; ``quick``: fewer steps."""
+    """Measure the arm's and the stress models at both schedules; ``quick``: fewer steps, and the arm's
+    models fitted on 4 minutes of simulated data instead of 30 (a smoke test: other models)."""
     from koopmpc.control.kqp import KQPSolver
     from koopmpc.control.qp import DAQPSolver
     from koopmpc.export import NATIVE_CFLAGS, export_c, load_c
@@ -253,7 +256,7 @@ def run(quick: bool = False) -> list[dict]:
     im = InputMap.valves()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", NumericalWarning)
-        for case in [*arm_cases(), *stress_cases()]:
+        for case in [*arm_cases(240.0 if quick else 1800.0), *stress_cases()]:
             model = case.model
             options = {"input_map": im, "horizon": HORIZON}
             py = case.controller(**options)
