@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from koopmpc.control._ccompile import cached_solver_library
-from koopmpc.control.qp import QPInfo
+from koopmpc.control.qp_types import QPInfo
 from koopmpc.errors import KoopmpcError
 
 __all__ = ["KQP_STATUS", "KQPSolver"]
