@@ -88,9 +88,11 @@ def test_consistent_model_keeps_the_filter_and_explicit_choices_are_kept():
     assert ctrl.check == ModelCheck(ctrl.check.unexplained_fraction, "filter")
     forced = KoopmanController(full_model(), data, input_map=BOUNDS, horizon=10, estimation="internal_model")
     assert forced.check.estimation == "internal_model"
-    # the internal model: process noise scaled to ~0 (the state follows the model), rate weight x10
+    # the internal model: process noise scaled to ~0 (the state follows the model), rate weight x10,
+    # disturbance walk x3
     np.testing.assert_allclose(forced._arrays["process_noise"], ctrl._arrays["process_noise"] * 1e-8)
     np.testing.assert_allclose(forced.mpc.S, 10 * ctrl.mpc.S)
+    assert forced._config["disturbance_noise"] == pytest.approx(3 * ctrl._config["disturbance_noise"])
     kept = KoopmanController(reduced_model(), data, input_map=BOUNDS, horizon=10, estimation="filter")
     assert kept.check.estimation == "filter"
     with pytest.raises(ValueError, match="estimation"):

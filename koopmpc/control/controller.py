@@ -58,15 +58,15 @@ DEFAULT_MARKER_NOISE_MM = 0.1
 #: within a few samples (a slow one competes with the raw-coordinate model's eigenvalue at 1).
 DEFAULT_DISTURBANCE_NOISE_MM2 = 0.1
 
-#: Largest share of the outputs' variance on ``data`` that the lift may leave unreconstructed before
-#: the controller stops estimating the lifted state from the measurements (``estimation="auto"``).
-#: The arm's full and balanced models: 0-0.5%; the paper's mode-power truncation: 10-42%
-#: (``docs/closed_loop.md``, "Reduced models").
+#: Largest share of the outputs' variance on ``data`` the lift may leave unreconstructed before the state
+#: is no longer estimated from the measurements (``estimation="auto"``). The arm's full and balanced
+#: models: 0-0.5%; the paper's mode-power truncation: 10-42% (``docs/closed_loop.md``, "Reduced models").
 LIFT_UNEXPLAINED_MAX = 0.01
-#: Factor on the process noise in the internal-model estimation (the state follows the model).
-INTERNAL_MODEL_PROCESS_SCALE = 1e-8
-#: Factor on the default rate weight in the internal-model estimation (a slower loop).
+INTERNAL_MODEL_PROCESS_SCALE = 1e-8  # on the process noise in the internal-model estimation
+#: Factors on the default rate weight and disturbance walk in the internal-model estimation (the arm's
+#: mode truncations run away with S x1 and 1 mm^2, settle with x10 and 0.1-1 mm^2; x3 chosen on seeds 102-103).
 INTERNAL_MODEL_RATE_FACTOR = 10.0
+INTERNAL_MODEL_DISTURBANCE_FACTOR = 3.0
 
 CONTROLLER_FORMAT = "koopmpc.KoopmanController"
 CONTROLLER_FORMAT_VERSION = 1
@@ -119,9 +119,8 @@ class ModelCheck:
         (:attr:`NoiseModel.unexplained_fraction`); None without ``data``/``noise``.
     estimation : {"filter", "internal_model"}
         ``"filter"``: the lifted state is estimated from the measurements (the model's residual
-        covariances). ``"internal_model"``: the state follows the model's own prediction from its
-        lifted start and only the output disturbance takes up the measurements (internal model
-        control), with a ten times heavier default rate weight.
+        covariances). ``"internal_model"``: the state follows the model from its lifted start and
+        only the output disturbance takes up the measurements (internal model control).
     message : str
         Why (empty for the filter chosen on a consistent model).
     """
@@ -175,13 +174,13 @@ class KoopmanController:
         they hold beyond ``C z`` is forced into it, and the loop runs away on the arm with the
         paper's mode truncation), so the state follows the model (internal model control) and a
         :class:`~koopmpc.errors.NumericalWarning` says so. :attr:`check` records the choice.
-        Forcing ``"internal_model"`` on a model that reconstructs the outputs well needs a
-        slower ``disturbance_noise`` (on the arm, balanced truncation to 16 states runs away
-        with the default and settles with 1e-3 of its measurement noise).
+        Forced on a model that reconstructs the outputs well it needs a slower
+        ``disturbance_noise`` (the arm's 16-state balanced model runs away with the default).
     offset_free : bool
         Estimate an output disturbance ``d`` (``y = C z + d``) and track ``y_ref - d``.
-    disturbance_noise : float
-        Random-walk variance of ``d`` per sample (output units squared).
+    disturbance_noise : float, optional
+        Random-walk variance of ``d`` per sample (output units squared; default 0.1, x3 in the
+        internal-model estimation).
     reconstruction_noise : bool
         Add the reconstruction-error variance of ``data`` to the measurement noise.
     process_noise, measurement_noise : array_like, optional
@@ -255,7 +254,7 @@ class KoopmanController:
         noise: Any = None,
         estimation: Literal["auto", "filter", "internal_model"] = "auto",
         offset_free: bool = True,
-        disturbance_noise: float = DEFAULT_DISTURBANCE_NOISE_MM2,
+        disturbance_noise: float | None = None,
         reconstruction_noise: bool = True,
         process_noise: Any = None,
         measurement_noise: Any = None,
@@ -299,6 +298,8 @@ class KoopmanController:
                                                                                "process_noise_scale")
         if internal:
             Qw = Qw * INTERNAL_MODEL_PROCESS_SCALE
+        if disturbance_noise is None:
+            disturbance_noise = DEFAULT_DISTURBANCE_NOISE_MM2 * (INTERNAL_MODEL_DISTURBANCE_FACTOR if internal else 1.0)
         if measurement_noise is None:
             Rv = np.maximum(np.full(p, marker_noise_mm**2) + recon, 1e-8)
         else:
@@ -585,7 +586,7 @@ def _model_check(noise: Any, estimation: str) -> ModelCheck:
             f"the model's lift leaves {100 * frac:.1f}% of the outputs' variance on data unreconstructed "
             f"(> {100 * LIFT_UNEXPLAINED_MAX:g}%): its state cannot be estimated from the measurements, so it "
             "follows the model's prediction and only the output disturbance is estimated (internal model "
-            "control, rate weight x10; docs/closed_loop.md)"))
+            "control, rate weight x10, disturbance walk x3; docs/closed_loop.md)"))
     return ModelCheck(frac, "filter")
 
 
