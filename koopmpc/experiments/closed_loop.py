@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from koopmpc._validation import as_array, positive_float, positive_int
-from koopmpc.control.controller import DEFAULT_MARKER_NOISE_MM, KoopmanController
+from koopmpc.control.controller import KoopmanController
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.lqr import LQR
 from koopmpc.data import Dataset
@@ -88,12 +88,11 @@ def arm_controller(model: Any, noise: NoiseModel | Dataset, *, rest_output: Any 
     if isinstance(noise, Dataset):
         noise = noise_model(model, noise)
     options.setdefault("valve_play", ARM_VALVE_PLAY)
-    marker = float(options.pop("marker_noise_mm", DEFAULT_MARKER_NOISE_MM))
-    recon = noise.reconstruction_variance if options.pop("reconstruction_noise", True) else 0.0
     with warnings.catch_warnings():
+        # the model check's warning (a lift that leaves the outputs unreconstructed): the study
+        # reports the controller's choice, ``controller.check``, in its tables instead
         warnings.simplefilter("ignore", NumericalWarning)
-        return KoopmanController(model, input_map=InputMap.valves(), process_noise=noise.process_noise,
-                                 measurement_noise=np.maximum(marker**2 + recon, 1e-8), rest_output=rest_output,
+        return KoopmanController(model, noise=noise, input_map=InputMap.valves(), rest_output=rest_output,
                                  **options)
 
 
