@@ -64,3 +64,15 @@ def test_rest_markers_are_the_true_markers_of_the_reset_arm():
     assert rest.shape == (45,) and np.all(np.isfinite(rest))
     pushed = ArmSpec(seed=3, push=Push((0.3, 0.0, 0.0), 0.0)).rest_markers_mm()  # a reset clears the push
     np.testing.assert_array_equal(pushed, rest)
+
+
+def test_history_length_is_the_rows_the_lifting_needs():
+    from koopmpc.errors import KoopmpcError
+    from koopmpc.experiments.lqr_poses import history_length
+    from koopmpc.model import KoopmanModel
+    from koopmpc.observables import Delays
+
+    A, B, C = 0.5 * np.eye(4), np.ones((4, 1)), np.eye(1, 4)
+    assert history_length(KoopmanModel(A, B, C, 0.1, observables=Delays(3))) == 4  # 3 delays + the current row
+    with pytest.raises(KoopmpcError, match="observables"):
+        history_length(KoopmanModel(A, B, C, 0.1))

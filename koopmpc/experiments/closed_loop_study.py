@@ -36,10 +36,11 @@ from koopmpc.experiments.closed_loop import (
 )
 from koopmpc.experiments.closed_loop_report import summarize_and_report
 from koopmpc.experiments.context import ClosedLoopByModel, OpenLoopPoses, StudyContext, StudySection
-from koopmpc.experiments.lqr_poses import DEFAULT_R_PER_DUTY2, make_lqr, pose_error_mm
+from koopmpc.experiments.lqr_poses import DEFAULT_R_PER_DUTY2, history_length, make_lqr, pose_error_mm
 from koopmpc.experiments.model_keys import reduced_model_keys
-from koopmpc.experiments.pose_selection import choose_poses
+from koopmpc.experiments.pose_selection import TargetPose, choose_poses
 from koopmpc.fit import fit_hdmd
+from koopmpc.model import KoopmanModel
 from koopmpc.observables import Delays
 from koopmpc.parallel import Task, run_tasks
 from koopmpc.plants.arm_spec import DEFAULT_DROPOUT, ArmSpec, Push, side_load
@@ -79,10 +80,10 @@ class _PoseTask:
     """A case on every (arm, pose), plus the open-loop plans replayed on the same arms (picklable)."""
 
     case: _Case
-    model: Any
+    model: KoopmanModel
     noise: NoiseModel
     rest_y: np.ndarray
-    poses: tuple[Any, ...]
+    poses: tuple[TargetPose, ...]
     arms: tuple[ArmSpec, ...]
     seconds: float
     plans: tuple[tuple[str, np.ndarray], ...] = ()
@@ -123,7 +124,7 @@ def _run_pose_task(task: _PoseTask) -> list[ClosedLoopRun]:
             run = run_pose_controller(ctrl, arm, pose, task.seconds, name=case.name, model_label=case.model_key)
             run.info["seed"] = arm.seed
             runs.append(_light(run) if task.light else run)
-    h = model.observables.history_length
+    h = history_length(model)
     if task.open_loop:
         plans, lqr = dict(task.plans), None
         for arm in task.arms:
@@ -152,7 +153,7 @@ def _run_pose_task(task: _PoseTask) -> list[ClosedLoopRun]:
 class _TrackingTask:
     """The moving-target experiment (picklable)."""
 
-    models: tuple[tuple[str, Any, NoiseModel], ...]
+    models: tuple[tuple[str, KoopmanModel, NoiseModel], ...]
     rest_y: np.ndarray
     arms: tuple[ArmSpec, ...]
     seconds: float
@@ -193,10 +194,10 @@ def _run_tracking_task(task: _TrackingTask) -> dict[str, Any]:
 class _PushTask:
     """The side-load experiment (picklable)."""
 
-    model: Any
+    model: KoopmanModel
     noise: NoiseModel
     rest_y: np.ndarray
-    pose: Any
+    pose: TargetPose
     arm: ArmSpec
     seconds: float
     plan: np.ndarray | None
@@ -213,7 +214,7 @@ def _run_push_task(task: _PushTask) -> list[ClosedLoopRun]:
     for name, options in (("closed_loop_mpc", {}), ("closed_loop_mpc_no_offset_free", {"offset_free": False})):
         ctrl = arm_controller(model, task.noise, rest_output=task.rest_y, **options)
         runs.append(run_pose_controller(ctrl, task.arm, task.pose, task.seconds, name=name))
-    h = model.observables.history_length
+    h = history_length(model)
     if task.plan is not None:
         runs.append(replay_open_loop(task.plan, task.arm, task.pose, warmup_steps=h - 1))
     else:
@@ -227,7 +228,7 @@ def _run_push_task(task: _PushTask) -> list[ClosedLoopRun]:
 class _FloorTask:
     """The best a constant command reaches on the clean arm (reachability of the pose)."""
 
-    pose: Any
+    pose: TargetPose
     arm: ArmSpec
     max_evaluations: int = 60
 

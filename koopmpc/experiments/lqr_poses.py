@@ -25,6 +25,7 @@ from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.experiments.pose_selection import TargetPose
 from koopmpc.loop import run_open_loop
 from koopmpc.metrics import marker_error_mm
+from koopmpc.model import KoopmanModel
 
 #: The LQR's law and target (:class:`koopmpc.control.LQR`) and where the plan is clipped (:func:`run_lqr_pose`).
 Law = Literal["steady_state", "paper"]
@@ -41,6 +42,7 @@ __all__ = [
     "VARIANTS",
     "PoseRun",
     "count_bound_violations",
+    "history_length",
     "make_lqr",
     "pose_error_mm",
     "rest_history",
@@ -71,6 +73,13 @@ VARIANTS: dict[str, tuple[Law, Target, Clip]] = {
 #: Command weights of the sensitivity check (full run only; not used to choose R).
 R_SENSITIVITY = (1e3, 1e5)
 
+
+
+def history_length(model: KoopmanModel) -> int:
+    """Measurements the model's lifting needs to start (``model.observables.history_length``)."""
+    if model.observables is None:
+        raise KoopmpcError("model must have observables (to lift the rest history), got none")
+    return int(model.observables.history_length)
 
 
 def rest_history(plant: Any, n_rows: int, u_rest: np.ndarray) -> np.ndarray:

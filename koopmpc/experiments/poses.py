@@ -59,6 +59,7 @@ from koopmpc.experiments.lqr_poses import (
     VARIANTS,
     PoseRun,
     count_bound_violations,
+    history_length,
     make_lqr,
     pose_error_mm,
     rest_history,
@@ -74,6 +75,7 @@ from koopmpc.experiments.model_keys import (
 from koopmpc.experiments.pose_selection import TargetPose, choose_poses
 from koopmpc.experiments.poses_report import pose_report, write_error_curves, write_rows_csv
 from koopmpc.files import write_text_atomic
+from koopmpc.model import KoopmanModel
 from koopmpc.parallel import run_tasks
 from koopmpc.plants.arm_spec import ArmSpec
 from koopmpc.plotting.control import plot_control_run, plot_error_curves
@@ -108,7 +110,7 @@ class _Task:
     """One model and one R: its Riccati solve and every (pose, variant) run with it (picklable)."""
 
     label: str
-    model: Any
+    model: KoopmanModel
     poses: tuple[TargetPose, ...]
     arm_factory: Any
     seconds: float
@@ -127,7 +129,7 @@ class _Task:
         im = lqr.input_map
         if im is None:  # pragma: no cover - make_lqr always gives one
             return "LQR failed: no input map"
-        history = rest_history(self.arm_factory(), self.model.observables.history_length, im.plant_inputs(im.lower))
+        history = rest_history(self.arm_factory(), history_length(self.model), im.plant_inputs(im.lower))
         out = []
         for pose in self.poses:
             for name in self.variants:
@@ -175,6 +177,7 @@ def run_pose_study(ctx: StudyContext, *, arm: Callable[[], Plant] | None = None)
     """
     c = ctx.config
     out = Path(ctx.out)
+    out.mkdir(parents=True, exist_ok=True)
     seconds = float(c.control_seconds)
     arm_factory = arm if arm is not None else ArmSpec(
         seed=int(c.seed) + ARM_SEED_OFFSET, marker_noise_mm=float(c.marker_noise_mm), dropout=0.0)
@@ -256,13 +259,11 @@ def run_pose_study(ctx: StudyContext, *, arm: Callable[[], Plant] | None = None)
                                 input_bounds=InputMap.valves(), title=f"{name} pose, {model_display_name(k, r.n_lift)}")
         figures[f"{name}_3d"] = ctx.figure(key, path)
 
-    full_model = ctx.models["full"]
-    assert full_model.observables is not None  # (lifted from data by fit_hdmd)
     handoff = OpenLoopPoses(
         poses=poses, arm=arm_factory,
         lqr=LQRSettings(Q_per_mm2=DEFAULT_Q_PER_MM2, R_per_duty2=R0, seconds=seconds, clip="deploy",
                         law=VARIANTS["deploy"][0], target=VARIANTS["deploy"][1],
-                        warmup_steps=full_model.observables.history_length - 1, u_rest=InputMap.valves().lower),
+                        warmup_steps=history_length(ctx.models["full"]) - 1, u_rest=InputMap.valves().lower),
         plans={p: {k: r.u for k, r in per.items()} for p, per in main.items()}, runs=main)
 
     def per_model(variant: str, name: str, attr: str, scale: float = 1.0) -> dict[str, Any]:
