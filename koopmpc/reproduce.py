@@ -12,6 +12,12 @@ Steps (each writes figures and adds its numbers to ``summary.json`` and ``report
    3dHardPose);
 6. beyond the paper: closed-loop MPC + Kalman filter on the same poses, nominal and
    mismatched arm, and a moving target.
+
+The steps share one :class:`~koopmpc.experiments.context.StudyContext`; what a step hands to a
+later one is a typed field of it, set here from the study's return value: the reductions
+(``ctx.reduction``, step 4) for the trade-off, the open-loop poses, arm and plans
+(``ctx.open_loop``, step 5) for the closed loop, and the closed loop per model
+(``ctx.closed_loop_by_model``, step 6) for the trade-off.
 """
 
 from __future__ import annotations
