@@ -17,7 +17,7 @@ import pytest
 
 from koopmpc import KoopmanModel
 from koopmpc.control import InputMap, KoopmanController
-from koopmpc.control.controller import LIFT_UNEXPLAINED_MAX, ModelCheck
+from koopmpc.control.model_check import LIFT_UNEXPLAINED_MAX, ModelCheck
 from koopmpc.data import Dataset
 from koopmpc.errors import NumericalWarning
 from koopmpc.estimation.noise import noise_model

@@ -10,6 +10,7 @@ nor dask.
 from koopmpc.control.controller import ControllerStatus, KoopmanController
 from koopmpc.control.input_map import InputMap
 from koopmpc.control.lqr import LQR, LQRPlan, LQRStatus
+from koopmpc.control.model_check import ModelCheck, model_check
 from koopmpc.control.mpc import MPC, MPCPlan, MPCStatus
 from koopmpc.control.steady_state import (
     SteadyState,
@@ -28,8 +29,10 @@ __all__ = [
     "LQRStatus",
     "MPCPlan",
     "MPCStatus",
+    "ModelCheck",
     "SteadyState",
     "SteadyStateSolver",
+    "model_check",
     "natural_z_ref",
     "steady_state_target",
 ]

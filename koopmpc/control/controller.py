@@ -34,10 +34,17 @@ import numpy as np
 
 from koopmpc._validation import as_array, check_shape, positive_float, positive_int, weight_matrix
 from koopmpc.control.input_map import InputMap
+from koopmpc.control.model_check import (
+    INTERNAL_MODEL_DISTURBANCE_FACTOR,
+    INTERNAL_MODEL_PROCESS_SCALE,
+    INTERNAL_MODEL_RATE_FACTOR,
+    ModelCheck,
+    model_check,
+)
 from koopmpc.control.mpc import MPC
 from koopmpc.errors import KoopmpcError, ModelFileError, NumericalWarning
 
-__all__ = ["ControllerStatus", "KoopmanController", "ModelCheck"]
+__all__ = ["ControllerStatus", "KoopmanController", "ModelCheck", "model_check"]  # the check re-exported
 
 #: Output weight per mm^2 on every marker coordinate (1 mm anywhere costs the same).
 DEFAULT_Q_PER_MM2 = 1.0
@@ -57,16 +64,6 @@ DEFAULT_MARKER_NOISE_MM = 0.1
 #: Random-walk variance of the output disturbance per sample (mm^2): a new offset is followed
 #: within a few samples (a slow one competes with the raw-coordinate model's eigenvalue at 1).
 DEFAULT_DISTURBANCE_NOISE_MM2 = 0.1
-
-#: Largest share of the outputs' variance on ``data`` the lift may leave unreconstructed before the state
-#: is no longer estimated from the measurements (``estimation="auto"``). The arm's full and balanced
-#: models: 0-0.5%; the paper's mode-power truncation: 10-42% (``docs/closed_loop.md``, "Reduced models").
-LIFT_UNEXPLAINED_MAX = 0.01
-INTERNAL_MODEL_PROCESS_SCALE = 1e-8  # on the process noise in the internal-model estimation
-#: Factors on the default rate weight and disturbance walk in the internal-model estimation (the arm's
-#: mode truncations run away with S x1 and 1 mm^2, settle with x10 and 0.1-1 mm^2; x3 chosen on seeds 102-103).
-INTERNAL_MODEL_RATE_FACTOR = 10.0
-INTERNAL_MODEL_DISTURBANCE_FACTOR = 3.0
 
 CONTROLLER_FORMAT = "koopmpc.KoopmanController"
 CONTROLLER_FORMAT_VERSION = 1
@@ -108,28 +105,6 @@ class ControllerStatus:
     n_lost: int
 
 
-@dataclass(frozen=True, slots=True)
-class ModelCheck:
-    """How the model was judged at construction, and the estimation chosen from it.
-
-    Attributes
-    ----------
-    unexplained_fraction : float or None
-        Share of the outputs' variance on ``data`` that ``model.lift`` cannot reconstruct
-        (:attr:`NoiseModel.unexplained_fraction`); None without ``data``/``noise``.
-    estimation : {"filter", "internal_model"}
-        ``"filter"``: the lifted state is estimated from the measurements (the model's residual
-        covariances). ``"internal_model"``: the state follows the model from its lifted start and
-        only the output disturbance takes up the measurements (internal model control).
-    message : str
-        Why (empty for the filter chosen on a consistent model).
-    """
-
-    unexplained_fraction: float | None
-    estimation: str
-    message: str = ""
-
-
 class KoopmanController:
     r"""Estimator + MPC + input map for a lab's loop, with the recipe that works on the arm as defaults.
 
@@ -169,7 +144,8 @@ class KoopmanController:
         used instead of ``data``.
     estimation : {"auto", "filter", "internal_model"}
         How the lifted state is estimated (see :class:`ModelCheck`). ``"auto"``: the filter,
-        unless the lift leaves more than :data:`LIFT_UNEXPLAINED_MAX` of the outputs' variance on
+        unless the lift leaves more than
+        :data:`~koopmpc.control.model_check.LIFT_UNEXPLAINED_MAX` of the outputs' variance on
         ``data`` unreconstructed; then the measurements cannot tell the model's state (what
         they hold beyond ``C z`` is forced into it, and the loop runs away on the arm with the
         paper's mode truncation), so the state follows the model (internal model control) and a
@@ -290,7 +266,7 @@ class KoopmanController:
             noise = noise_model(model, data) if noise is None else noise
             process_noise = noise.process_noise
             recon = noise.reconstruction_variance if reconstruction_noise else recon
-        self.check = _model_check(noise, estimation)
+        self.check = model_check(noise, estimation)
         internal = self.check.estimation == "internal_model"
         if internal and estimation == "auto":
             warnings.warn(self.check.message, NumericalWarning, stacklevel=2)
@@ -572,22 +548,6 @@ class KoopmanController:
     def __repr__(self) -> str:
         return (f"KoopmanController(n_lift={self.estimator.n_lift}, horizon={self.horizon}, "
                 f"offset_free={self._config['offset_free']}, solver={self.mpc.backend.name!r})")
-
-
-def _model_check(noise: Any, estimation: str) -> ModelCheck:
-    """The :class:`ModelCheck` of a model from its noise model (None: covariances given by hand)."""
-    frac = None if noise is None else float(noise.unexplained_fraction)
-    if estimation == "filter":
-        return ModelCheck(frac, "filter")
-    if estimation == "internal_model":
-        return ModelCheck(frac, "internal_model", "internal-model estimation requested")
-    if frac is not None and frac > LIFT_UNEXPLAINED_MAX:
-        return ModelCheck(frac, "internal_model", (
-            f"the model's lift leaves {100 * frac:.1f}% of the outputs' variance on data unreconstructed "
-            f"(> {100 * LIFT_UNEXPLAINED_MAX:g}%): its state cannot be estimated from the measurements, so it "
-            "follows the model's prediction and only the output disturbance is estimated (internal model "
-            "control, rate weight x10, disturbance walk x3; docs/closed_loop.md)"))
-    return ModelCheck(frac, "filter")
 
 
 def _json_safe(value: Any) -> bool:

@@ -17,6 +17,7 @@ from koopmpc.control.controller import (
     DEFAULT_S_PER_DUTY2,
 )
 from koopmpc.control.input_map import InputMap
+from koopmpc.control.model_check import LIFT_UNEXPLAINED_MAX
 from koopmpc.experiments.closed_loop import ClosedLoopRun
 from koopmpc.experiments.context import ClosedLoopByModel, StudyContext, StudySection
 from koopmpc.experiments.lqr_poses import STEADY_WINDOW_S
@@ -342,6 +343,13 @@ def _report(
         + ", ".join(f"{k} {_fmt(v, 2)} mm" for k, v in settings["reconstruction_rms_mm"].items())
         + f" RMS), output disturbance (random walk {DEFAULT_DISTURBANCE_NOISE_MM2:g} mm^2 per sample); the valves' "
         f"play ({settings['valve_play']:g} duty, measured once for the hardware) inverted in the command. "
+        "The controller's model check (share of the markers' variance its lift leaves unreconstructed on the "
+        f"verification half; above {100 * LIFT_UNEXPLAINED_MAX:g}% the state follows the model and only the output "
+        "disturbance is estimated, with the rate weight x10 and the disturbance walk x3: `docs/closed_loop.md`, "
+        "\"Reduced models\"): "
+        + ", ".join(f"{model_display_name(k, n_lift.get(k, 0))} {_fmt(v['unexplained_pct'], 2)}% "
+                    f"({v['estimation'].replace('_', ' ')})" for k, v in settings.get("model_check", {}).items())
+        + ". "
         + ("Quick run: the full model only, short runs, no ablation. " if quick else "")
         + f"Runtime {settings['runtime_s']:.1f} s.\n",
         "### Targets\n",

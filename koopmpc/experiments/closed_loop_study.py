@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize
 
+from koopmpc.control.model_check import model_check
 from koopmpc.datasets import settled_pose
 from koopmpc.errors import NumericalWarning
 from koopmpc.estimation.noise import NoiseModel, noise_model
@@ -383,6 +384,8 @@ def run_closed_loop_study(
         "arm_seed": arm_seed, "seconds": seconds, "marker_noise_mm": noise_mm, "dropout": DEFAULT_DROPOUT,
         "open_loop_R_per_duty2": lqr_R, "valve_play": ARM_VALVE_PLAY, "seeds": list(seeds),
         "reconstruction_rms_mm": {k: n.reconstruction_rms_mm for k, n in noises.items()},
+        "model_check": {k: {"unexplained_pct": 100 * n.unexplained_fraction, "estimation": model_check(n).estimation}
+                        for k, n in noises.items()},
         "runtime_s": time.perf_counter() - t_start,
     }
     return summarize_and_report(ctx, out, poses, keys, main_runs, ablation_runs, bound_runs, tracking, push_runs,
