@@ -129,6 +129,32 @@ def test_plan_clips_to_bounds_and_counts_clipped_steps():
     assert lqr.status.clipped and lqr.status.solver == "riccati"
 
 
+def test_plan_along_a_moving_target_follows_a_reachable_trajectory():
+    # the target moves between poses the model holds; each step steers toward its own target
+    model = random_model(8, 3, 5, seed=6, radius=1.05)
+    poses = [model.C @ np.linalg.solve(np.eye(8) - model.A, model.B @ u)
+             for u in (np.array([0.2, -0.1, 0.3]), np.array([-0.1, 0.25, 0.0]))]
+    traj = np.array([poses[0]] * 150 + [poses[1]] * 150)
+    lqr = LQR(model, 10.0, 0.1)
+    U = lqr.plan(np.zeros(8), traj, 300)
+    y = lqr.last_plan_info.y_pred
+    np.testing.assert_allclose(y[149], poses[0], atol=1e-7)
+    np.testing.assert_allclose(y[300], poses[1], atol=1e-7)
+    # a trajectory of one repeated target is the constant-target plan, bit for bit
+    np.testing.assert_array_equal(lqr.plan(np.zeros(8), np.tile(poses[0], (40, 1)), 40),
+                                  lqr.plan(np.zeros(8), poses[0], 40))
+    # with clip="rollout" it is the law applied step by step on the model, as control() would
+    im = InputMap.box([-0.2] * 3, [0.2] * 3)
+    boxed = LQR(model, 10.0, 0.1, input_map=im)
+    U = boxed.plan(np.zeros(8), traj, 300, clip="rollout")
+    z = np.zeros(8)
+    for k in range(300):
+        np.testing.assert_allclose(U[k], boxed.control(z, traj[k]), atol=1e-12)
+        z = model.A @ z + model.B @ U[k]
+    with pytest.raises(KoopmpcError, match=r"y_ref must have shape \(5,\) or \(10, 5\)"):
+        lqr.plan(np.zeros(8), traj[:9], 10)
+
+
 def test_control_is_bounded_and_reports_clipping():
     model = random_model(6, 2, 2, seed=7)
     im = InputMap.box(-0.2, 0.2, n_inputs=2)

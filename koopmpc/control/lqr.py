@@ -360,7 +360,9 @@ class LQR:
         Parameters
         ----------
         z0 : array_like of shape (n,)
-        y_ref : array_like of shape (p,)
+        y_ref : array_like of shape (p,) or (steps, p)
+            The target, or one target per step (a moving target: step ``i`` steers toward the
+            steady state of ``y_ref[i]``, as :meth:`control` would at that step).
         steps : int
         disturbance : array_like of shape (p,), optional
 
@@ -371,7 +373,11 @@ class LQR:
         start = time.perf_counter()
         z = self._check_state(z0, "z0")
         steps = positive_int(steps, "steps")
-        z_ref, u_ref = self.target(self._tracked_output(y_ref, disturbance))
+        refs = as_array(y_ref, "y_ref", ndim=(1, 2))
+        if refs.ndim == 2 and refs.shape[0] != steps:
+            raise KoopmpcError(f"y_ref must have shape ({self.n_outputs},) or ({steps}, {self.n_outputs}) for "
+                               f"steps={steps}, got {refs.shape}")
+        targets = [self.target(self._tracked_output(r, disturbance)) for r in (refs if refs.ndim == 2 else [refs])]
         U = np.empty((steps, self.n_inputs))
         Z = np.empty((steps + 1, self.n_lift))
         Z[0] = z
@@ -379,6 +385,7 @@ class LQR:
             raise KoopmpcError(f"clip must be 'deploy' or 'rollout', got {clip!r}")
         n_clipped = 0
         for i in range(steps):
+            z_ref, u_ref = targets[i if len(targets) > 1 else 0]
             u = self._law(Z[i], z_ref, u_ref)
             if clip == "rollout":
                 u, clipped = self._limit(u)
@@ -393,7 +400,7 @@ class LQR:
             for i in range(steps):  # the model's prediction for the commands sent
                 Z[i + 1] = self._A @ Z[i] + self._BM @ U[i] + self._Bc
         self.last_plan_info = LQRPlan(u=U, z=Z, y_pred=Z @ self._C.T, n_clipped=n_clipped, u_unclipped=unclipped)
-        self._record(start, z - z_ref, n_clipped)
+        self._record(start, z - targets[0][0], n_clipped)
         return U.copy()
 
     def _record(self, start: float, dz: np.ndarray, n_clipped: int) -> None:

@@ -419,19 +419,6 @@ def rotating_trajectory(
     return np.asarray(Y)[n_settle:], U[n_settle:]
 
 
-def _lqr_rollout(lqr: LQR, model: Any, z0: np.ndarray, y_ref: np.ndarray) -> np.ndarray:
-    """The LQR law rolled out on the model toward a moving target (an open-loop plan)."""
-    im = lqr.input_map or InputMap.valves()
-    M, c = im.model_input_map(int(np.asarray(model.B).shape[1]))
-    A, B = np.asarray(model.A), np.asarray(model.B)
-    z = np.asarray(z0, dtype=float)
-    U = np.empty((y_ref.shape[0] - 1, im.n_variables))
-    for k in range(U.shape[0]):
-        U[k] = lqr.control(z, y_ref[k])
-        z = A @ z + B @ (M @ U[k] + c)
-    return U
-
-
 def run_tracking_open_loop(
     model: Any,
     arm: Callable[[], Any],
@@ -469,7 +456,8 @@ def run_tracking_open_loop(
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NumericalWarning)
             z0 = model.lift(_rest_history(arm, h, lqr.input_map, rest_output))
-            U = _lqr_rollout(lqr, model, z0, traj)
+            # the law rolled out on the model along the target, clipped as it goes (an open-loop plan)
+            U = lqr.plan(z0, traj[:-1], traj.shape[0] - 1, clip="rollout")
     run = replay_open_loop(InputMap.valves().project(as_array(U, "U", ndim=2)), arm, traj, warmup_steps=h - 1,
                            name=name, model_label=model_label, n_lift=int(np.asarray(model.A).shape[0]))
     run.pose = "trajectory"
