@@ -200,7 +200,7 @@ def test_input_delays_and_a_start_from_a_command_history(tmp_path):
 def test_library_builds_as_strict_c99_with_make_and_runs_its_example(linear):
     _, _, _, out, _ = linear
     cc = find_compiler()
-    sources = ["kmpc.c", "kqp.c", "kmpc_data.c", "example_loop.c"]
+    sources = ["kmpc.c", "kqp.c", "kbox.c", "kmpc_data.c", "example_loop.c"]
     for flags in ([], ["-DKOOPMPC_FLOAT"]):
         res = subprocess.run([cc, "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", *flags, *sources, "-lm",
                               "-o", "example"], cwd=out, capture_output=True, text=True)  # fmt: skip

@@ -21,7 +21,7 @@ from koopmpc.errors import KoopmpcError
 __all__ = ["CSRC", "DEFAULT_CFLAGS", "NATIVE_CFLAGS", "CompilerNotFoundError", "build_shared",
            "cached_solver_library", "find_compiler"]
 
-#: The QP solver's C sources (``kqp.h``, ``kqp.c``), package data.
+#: The QP solver's C sources (``kqp.h``/``kqp.c``, ``kbox.h``/``kbox.c``), package data.
 CSRC = Path(__file__).resolve().parent / "csrc"
 
 #: Flags of the shared libraries built here: the exported Makefile's (portable C99, ``-O3``), with
@@ -79,15 +79,15 @@ def build_shared(sources: list[Path], out: Path, *, defines: tuple[str, ...] = (
 
 
 def cached_solver_library(float_build: bool = False, cflags: tuple[str, ...] = DEFAULT_CFLAGS) -> Path:
-    """The QP solver alone (``csrc/kqp.c``) as a shared library, built once per source version and
+    """The QP solver alone (``csrc/kqp.c``, ``csrc/kbox.c``) as a shared library, built once per source version and
     flags in a cache folder (``$KOOPMPC_CACHE``, default the system's temporary folder)."""
-    src = CSRC / "kqp.c"
-    digest = hashlib.sha256(src.read_bytes() + (CSRC / "kqp.h").read_bytes()
+    src = [CSRC / "kqp.c", CSRC / "kbox.c"]
+    digest = hashlib.sha256(b"".join((CSRC / f).read_bytes() for f in ("kqp.c", "kqp.h", "kbox.c", "kbox.h"))
                             + " ".join(cflags).encode()).hexdigest()[:16]
     cache = Path(os.environ.get("KOOPMPC_CACHE", Path(tempfile.gettempdir()) / f"koopmpc-{os.getuid()}"))
     out = cache / f"kqp-{digest}{'-float' if float_build else ''}.so"
     if not out.exists():
         tmp = out.with_name(f"{out.stem}-{os.getpid()}.so")
-        built = build_shared([src], tmp, defines=("KOOPMPC_FLOAT",) if float_build else (), cflags=cflags)
+        built = build_shared(src, tmp, defines=("KOOPMPC_FLOAT",) if float_build else (), cflags=cflags)
         os.replace(built, out)
     return out

@@ -2,9 +2,16 @@
 
 The solver (``csrc/kqp.c``, package data beside this module) is Goldfarb and Idnani's dual active-set method on the
 precomputed inverse Cholesky factor of the Hessian, keeping its active set and factorisation
-between solves; it is the solver inside the C library of :func:`koopmpc.export.export_c`, so a
-Python controller with ``solver="kqp"`` runs the same arithmetic. It is compiled once with the
-system C compiler (cached per source version) and called through ctypes.
+between solves. A QP with bounds only (no general rows: the condensed MPC without rate limits) goes
+first to ``csrc/kbox.c``, a primal active-set method on a Cholesky factor of the free variables'
+Hessian that is updated, not refactored, as variables are fixed or freed, warm-started from the
+last solution's active set shifted one stage (with ``stage_vars``); the dual method takes over if
+it fails. On the arm's MPC sequences whose bounds bind it needs 1.4-1.6 iterations per solve
+instead of 6-7, about 0.7x the dual method's time (``benchmarks/bench_kbox.py``,
+``docs/benchmarks.md``). Both are exact active-set methods, and both are inside the C library of
+:func:`koopmpc.export.export_c`, so a Python controller with ``solver="kqp"`` runs the same
+arithmetic. It is compiled once with the system C compiler (cached per source version) and called
+through ctypes.
 """
 
 from __future__ import annotations
@@ -26,6 +33,16 @@ KQP_STATUS = {1: "solved", -1: "primal infeasible", -4: "iteration limit reached
 _INF = 1e30
 
 
+class _KBOX(ctypes.Structure):
+    _fields_ = [
+        *[(name, ctypes.c_int) for name in ("nv", "max_iter", "stage_vars", "block_steps")],
+        ("dual_tol", ctypes.c_double),
+        *[(name, ctypes.c_void_p) for name in ("H", "L", "x", "c", "w", "v", "xd", "xunc", "state", "freel", "list",
+                                               "order", "prev")],
+        *[(name, ctypes.c_int) for name in ("nf", "has_prev", "shift_next", "status", "iterations", "n_fixed")],
+    ]  # fmt: skip
+
+
 class _KQP(ctypes.Structure):
     _fields_ = [
         ("nv", ctypes.c_int), ("nr", ctypes.c_int),
@@ -35,7 +52,7 @@ class _KQP(ctypes.Structure):
         *[(name, ctypes.c_void_p) for name in ("J", "R", "Hinv", "x", "d", "z", "r", "u", "tmp", "slack", "dummy",
                                                "act", "pos", "list")],
         ("nact", ctypes.c_int), ("status", ctypes.c_int), ("iterations", ctypes.c_int),
-        ("iterations_prev", ctypes.c_int),
+        ("iterations_prev", ctypes.c_int), ("method", ctypes.c_int), ("use_box", ctypes.c_int), ("box", _KBOX),
     ]  # fmt: skip
 
 
@@ -50,7 +67,9 @@ def _library() -> Any:
     lib.kqp_duals.restype = None
     lib.kqp_cold.argtypes = [ctypes.POINTER(_KQP)]
     lib.kqp_mem_reals.argtypes = lib.kqp_mem_ints.argtypes = [ctypes.c_int, ctypes.c_int]
-    lib.kqp_mem_reals.restype = lib.kqp_mem_ints.restype = ctypes.c_size_t
+    lib.kqp_mem_reals.restype = lib.kqp_mem_ints.restype = lib.kqp_struct_bytes.restype = ctypes.c_size_t
+    if lib.kqp_struct_bytes() != ctypes.sizeof(_KQP):  # pragma: no cover - the binding's layout is kqp.h's
+        raise KoopmpcError(f"kqp_t is {lib.kqp_struct_bytes()} bytes in C but {ctypes.sizeof(_KQP)} in the binding")
     return lib
 
 
@@ -84,24 +103,33 @@ class KQPSolver:
     tol : float
         Constraint-violation tolerance in the rows' units (duty cycles for the MPC).
     stage_vars : int
-        Variables per MPC stage (``m``; 0: no shifted warm start). With it, a solve that needed
-        more than ``shift_after`` iterations hands the next one its active set moved one stage
-        earlier (the MPC problem one sample later) instead of the set itself.
+        Variables per MPC stage (``m``; 0: no shifted warm start). With it, the dual method hands
+        the next solve, after one that needed more than ``shift_after`` iterations, its active set
+        moved one stage earlier (the MPC problem one sample later) instead of the set itself; the
+        box-only method moves its set every time, unless the last solution's set was closer to its
+        predecessor unmoved.
     shift_after : int
         See ``stage_vars``.
+    box : bool
+        Solve a QP without general rows with the box-only primal method first (the default). Off:
+        the dual method alone, which is faster on plans that alternate between their bounds from
+        one stage to the next (the free set then changes at every stage, and the primal method
+        refactors; ``docs/benchmarks.md``, export).
 
     Notes
     -----
-    Needs a positive definite ``H`` (the condensed MPC's is) and a C compiler at setup.
+    Needs a positive definite ``H`` (the condensed MPC's is) and a C compiler at setup. ``iterations``
+    counts the box method's fixing and freeing steps, or the dual method's additions and removals.
     Measured against DAQP in ``benchmarks/bench_export.py`` (``docs/benchmarks.md``).
     """
 
     name = "kqp"
     wants_warm_guess = False  # keeps its own active set
 
-    def __init__(self, tol: float = 1e-11, stage_vars: int = 0, shift_after: int = 8) -> None:
+    def __init__(self, tol: float = 1e-11, stage_vars: int = 0, shift_after: int = 8, box: bool = True) -> None:
         self.tol = float(tol)
         self.stage_vars, self.shift_after = int(stage_vars), int(shift_after)
+        self.box = bool(box)
         self._max_iter = 1000
         self._s: _KQP | None = None
 
@@ -123,6 +151,7 @@ class KQPSolver:
         self._lib.kqp_setup(ctypes.byref(self._s), nv, nr, self._J0.ctypes.data, *(a.ctypes.data for a in self._rows),
                             self._mem.ctypes.data, self._imem.ctypes.data)
         self._s.tol = self.tol
+        self._s.use_box = int(self.box and nr == 0)
         if self.stage_vars > 0:
             if nv % self.stage_vars:
                 raise KoopmpcError(f"stage_vars = {self.stage_vars} does not divide the {nv} variables")

@@ -38,9 +38,10 @@ def export_c(controller: Any, out_dir: str | Path, *, preview: bool = False) -> 
     Returns
     -------
     Path
-        ``out_dir``, holding ``kmpc.h`` (the API), ``kmpc.c``, ``kqp.h``/``kqp.c`` (the QP solver),
-        the generated ``kmpc_data.h``/``kmpc_data.c``, ``Makefile``, ``CMakeLists.txt``,
-        ``example_loop.c`` and ``kmpc_meta.json`` (sizes and the input map, for :func:`load_c`).
+        ``out_dir``, holding ``kmpc.h`` (the API), ``kmpc.c``, ``kqp.h``/``kqp.c`` and
+        ``kbox.h``/``kbox.c`` (the QP solver), the generated ``kmpc_data.h``/``kmpc_data.c``,
+        ``Makefile``, ``CMakeLists.txt``, ``example_loop.c`` and ``kmpc_meta.json`` (sizes and the
+        input map, for :func:`load_c`).
 
     Raises
     ------

@@ -1,6 +1,6 @@
 """Generate the C99 library of one fitted controller: data file, header and build files.
 
-The library (``templates/kmpc.c``, the QP solver ``koopmpc/control/csrc/kqp.c``) is generic; all
+The library (``templates/kmpc.c``, the QP solver ``koopmpc/control/csrc/kqp.c``, ``kbox.c``) is generic; all
 that belongs to one controller is precomputed here and written to ``kmpc_data.h`` (sizes) and ``kmpc_data.c``
 (``static const`` arrays):
 
@@ -37,7 +37,8 @@ from koopmpc.files import write_bytes_atomic, write_text_atomic
 __all__ = ["controller_data", "write_library"]
 
 _BIG = 1e30
-SOURCES = ("kqp.h", "kqp.c", "kmpc.h", "kmpc.c", "Makefile", "CMakeLists.txt", "example_loop.c", "kmpc_bench.c")
+SOURCES = ("kqp.h", "kqp.c", "kbox.h", "kbox.c", "kmpc.h", "kmpc.c", "Makefile", "CMakeLists.txt", "example_loop.c",
+           "kmpc_bench.c")
 #: Every file :func:`koopmpc.export.export_c` writes (``build/`` holds what :func:`load_c` compiles).
 OUTPUT_FILES = (*SOURCES, "kmpc_data.h", "kmpc_data.c", "kmpc_meta.json")
 
@@ -74,6 +75,12 @@ def _shift_after(mpc: Any) -> int:
         assert backend is not None  # (it has a name)
         return int(backend.shift_after) if backend.stage_vars > 0 else 1 << 30
     return SHIFT_AFTER
+
+
+def _qp_box(mpc: Any) -> int:
+    """Whether box-only QPs go to the primal method first: the Python backend's choice when it is ``kqp``, else yes."""
+    backend = getattr(mpc, "backend", None)
+    return int(getattr(backend, "box", True)) if getattr(backend, "name", None) == "kqp" else 1
 
 
 def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]:
@@ -176,7 +183,7 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "NCOPY": int(copy_dst.size), "NCOPYRUNS": int(run_start.size), "NHCOLS": int(h_cols.size),
         "NHUNIT": int(h_unit_cols.size),
         "NFCOLS": int(f_cols.size), "F_CONTIGUOUS": int(f_contiguous),
-        "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc),
+        "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc), "QP_BOX": _qp_box(mpc),
         "PLAY": int(play > 0), "PREVIEW": int(bool(preview)),
     }  # fmt: skip
     real, integer = "kqp_real", "int"
@@ -265,5 +272,5 @@ def write_library(controller: Any, out_dir: str | Path, *, preview: bool = False
     ]
     write_text_atomic(out / "kmpc_data.c", "\n".join(body))
     for name in SOURCES:
-        write_bytes_atomic(out / name, ((CSRC if name.startswith("kqp") else TEMPLATES) / name).read_bytes())
+        write_bytes_atomic(out / name, ((CSRC if name.startswith(("kqp", "kbox")) else TEMPLATES) / name).read_bytes())
     return out, description

@@ -17,6 +17,7 @@
 
 size_t kqp_mem_reals(int nv, int nr) { return KQP_MEM_REALS(nv, nr); }
 size_t kqp_mem_ints(int nv, int nr) { return KQP_MEM_INTS(nv, nr); }
+size_t kqp_struct_bytes(void) { return sizeof(kqp_t); }
 
 void kqp_setup(kqp_t *s, int nv, int nr, const kqp_real *J0, const int *row_ptr, const int *row_idx,
                const kqp_real *row_val, kqp_real *mem, int *imem)
@@ -52,6 +53,10 @@ void kqp_setup(kqp_t *s, int nv, int nr, const kqp_real *J0, const int *row_ptr,
     s->shift_after = 8;
     s->status = 0;
     s->iterations = 0;
+    s->method = 0;
+    s->use_box = nr == 0;
+    if (nr == 0) /* kbox's memory after kqp's */
+        kbox_setup(&s->box, nv, J0, s->dummy + nv, s->list + 2 * (nv + nr));
     { /* H^-1 = J0 J0' (J0 upper triangular): entry (a, b) sums over the columns j >= max(a, b) */
         int a, b, j;
         for (b = 0; b < nv; ++b)
@@ -69,6 +74,7 @@ void kqp_cold(kqp_t *s)
     int i, nc = s->nv + s->nr;
     s->nact = 0; /* J1 and R empty: the columns of J are written as constraints are added */
     for (i = 0; i < nc; ++i) s->pos[i] = -1;
+    if (s->nr == 0) kbox_cold(&s->box);
 }
 
 /* n' v for constraint c (side 0: +a, side 1: -a) */
@@ -412,6 +418,22 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
     kqp_real *x = s->x;
     s->iterations_prev = s->iterations;
     s->iterations = 0;
+    if (s->use_box && s->nr == 0) {
+        s->method = 1;
+        s->box.max_iter = s->max_iter;
+        s->box.stage_vars = s->stage_vars;
+        if (kbox_solve_unc(&s->box, x_unc, lb, ub) == KBOX_SOLVED) {
+            memcpy(x, s->box.x, sizeof(kqp_real) * nv);
+            s->iterations = s->box.iterations;
+            s->status = KQP_SOLVED;
+            return s->status;
+        }
+        /* the dual method from scratch */
+        s->nact = 0;
+        for (i = 0; i < nc; ++i) s->pos[i] = -1;
+        s->iterations_prev = 0;
+    }
+    s->method = 2;
     if (s->max_iter <= 0) {
         s->status = KQP_ITER_LIMIT;
         return s->status;
@@ -561,6 +583,10 @@ void kqp_duals(const kqp_t *s, kqp_real *dual)
     int i, nc = s->nv + s->nr;
     for (i = 0; i < nc; ++i) dual[i] = 0;
     if (s->status != KQP_SOLVED) return;
+    if (s->method == 1) {
+        kbox_duals(&s->box, dual);
+        return;
+    }
     for (i = 0; i < s->nact; ++i) {
         int c = s->act[i] >> 1, side = s->act[i] & 1;
         dual[c] = side ? s->u[i] : -s->u[i];

@@ -16,6 +16,11 @@
  * (to rounding). Between solves the active set and its factorisation are kept
  * (only q and the bounds change in MPC): the next solve starts from that set.
  *
+ * A QP without general rows (nr = 0, bounds only) is solved by the primal active-set method of
+ * kbox.h instead (use_box; fewer iterations, and a cheaper warm start, on MPC sequences whose
+ * bounds bind: benchmarks/bench_kbox.py); this dual method takes over from the previous active set
+ * cleared whenever kbox fails (its iteration limit, a numerical failure).
+ *
  * No allocation: the caller gives one block of KQP_MEM_REALS(nv, nr) reals and
  * KQP_MEM_INTS(nv, nr) ints.
  */
@@ -24,11 +29,7 @@
 
 #include <stddef.h>
 
-#ifdef KOOPMPC_FLOAT
-typedef float kqp_real;
-#else
-typedef double kqp_real;
-#endif
+#include "kbox.h" /* (kqp_real) */
 
 /* status codes */
 #define KQP_SOLVED 1
@@ -36,8 +37,9 @@ typedef double kqp_real;
 #define KQP_ITER_LIMIT (-4)
 #define KQP_NOT_FINITE (-8)
 
-#define KQP_MEM_REALS(nv, nr) (3 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)))
-#define KQP_MEM_INTS(nv, nr) ((size_t)(nv) + 3 * ((size_t)(nv) + (nr)))
+#define KQP_MEM_REALS(nv, nr) \
+    (3 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)) + ((nr) == 0 ? KBOX_MEM_REALS(nv) : 0))
+#define KQP_MEM_INTS(nv, nr) ((size_t)(nv) + 3 * ((size_t)(nv) + (nr)) + ((nr) == 0 ? KBOX_MEM_INTS(nv) : 0))
 
 typedef struct {
     int nv, nr;
@@ -61,8 +63,10 @@ typedef struct {
     int *pos;              /* (nv + nr) position in act, or -1 */
     int *list;             /* (2 (nv + nr)) scratch */
     int nact;
-    /* outcome of the last solve */
-    int status, iterations, iterations_prev;
+    /* outcome of the last solve; method: 1 kbox, 2 this dual method */
+    int status, iterations, iterations_prev, method;
+    int use_box; /* 1 (the default when nr = 0): kbox first */
+    kbox_t box;
 } kqp_t;
 
 /* Set up the solver on the caller's memory (KQP_MEM_REALS / KQP_MEM_INTS entries). */
@@ -81,5 +85,6 @@ int kqp_solve(kqp_t *s, const kqp_real *q, const kqp_real *lb, const kqp_real *u
 void kqp_duals(const kqp_t *s, kqp_real *dual);
 size_t kqp_mem_reals(int nv, int nr);
 size_t kqp_mem_ints(int nv, int nr);
+size_t kqp_struct_bytes(void);
 
 #endif

@@ -13,14 +13,14 @@ endif
 ifeq ($(FLOAT),1)
 CPPFLAGS += -DKOOPMPC_FLOAT
 endif
-OBJ = kmpc.o kqp.o kmpc_data.o
+OBJ = kmpc.o kqp.o kbox.o kmpc_data.o
 
 all: libkmpc.a example_loop
 
 libkmpc.a: $(OBJ)
 	$(AR) rcs $@ $(OBJ)
 
-%.o: %.c kmpc.h kqp.h kmpc_data.h
+%.o: %.c kmpc.h kqp.h kbox.h kmpc_data.h
 	$(CC) $(CPPFLAGS) $(CFLAGS) -c $< -o $@
 
 example_loop: example_loop.c libkmpc.a

@@ -8,7 +8,10 @@
  *      stored full gain and (H P H' + R)^-1 with a Cholesky factorisation of the lost entries'
  *      block), including the constant output disturbance estimate;
  *   2. the condensed MPC quadratic program (box bounds on every move, optional rate limits)
- *      solved exactly by a dual active-set method (kqp.h), warm-started from the last active set;
+ *      solved exactly (kqp.h): with bounds only by a primal active-set method on an updated
+ *      Cholesky factor of the free moves' Hessian (kbox.h), warm-started from the last plan's
+ *      active set shifted one stage; with rate limits by a dual active-set method, warm-started
+ *      from the last active set (which also takes over when kbox fails);
  *   3. the exact projection of the first move onto its bounds and rate limits, and, if the
  *      solver failed, the fallback: the previous plan shifted by one step, or the steady-state
  *      input of the reference (clipped);

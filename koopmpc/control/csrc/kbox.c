@@ -1,0 +1,410 @@
+/* kbox: primal active-set solver for box-constrained QPs, see kbox.h. */
+#include "kbox.h"
+
+#include <math.h>
+#include <string.h>
+
+#ifdef KOOPMPC_FLOAT
+#define KBOX_SQRT sqrtf
+#define KBOX_DUAL_TOL 1e-5f
+#define KBOX_PIVOT 1e-6f
+#else
+#define KBOX_SQRT sqrt
+#define KBOX_DUAL_TOL 1e-13
+#define KBOX_PIVOT 1e-13
+#endif
+#define KBOX_INF ((kqp_real)1e30)
+
+void kbox_setup(kbox_t *s, int nv, const kqp_real *J0, kqp_real *mem, int *imem)
+{
+    size_t nn = (size_t)nv * nv;
+    int i, j, k;
+    s->nv = nv;
+    s->max_iter = 1000;
+    s->stage_vars = 0;
+    s->block_steps = 3;
+    s->dual_tol = KBOX_DUAL_TOL;
+    s->H = mem;
+    s->L = mem + nn;
+    s->x = mem + 2 * nn;
+    s->c = s->x + nv;
+    s->w = s->c + nv;
+    s->v = s->w + nv;
+    s->xd = s->v + nv;
+    s->xunc = s->xd + nv;
+    s->state = imem;
+    s->freel = imem + nv;
+    s->list = imem + 2 * nv;
+    s->order = imem + 3 * nv;
+    s->prev = imem + 4 * nv;
+    s->shift_next = 1;
+    for (i = 0; i < nv; ++i) s->order[i] = i;
+    /* L = J0^-T: solve J0' L' = I column by column into the upper triangle of H (as scratch) ... */
+    {
+        kqp_real *U = s->H; /* U = J0^-1 (upper), column-major */
+        for (i = 0; i < (int)nn; ++i) U[i] = 0;
+        for (j = 0; j < nv; ++j) { /* column j of U: J0 U_j = e_j, back substitution */
+            kqp_real *u = U + (size_t)j * nv;
+            for (i = j; i >= 0; --i) {
+                kqp_real t = i == j ? 1 : 0;
+                for (k = i + 1; k <= j; ++k) t -= J0[i + (size_t)k * nv] * u[k];
+                u[i] = t / J0[i + (size_t)i * nv];
+            }
+        }
+        for (j = 0; j < nv; ++j) /* L = U' (lower) */
+            for (i = 0; i < nv; ++i) s->L[i + (size_t)j * nv] = i >= j ? U[j + (size_t)i * nv] : 0;
+    }
+    /* ... then H = L L' */
+    for (j = 0; j < nv; ++j)
+        for (i = j; i < nv; ++i) {
+            kqp_real t = 0;
+            for (k = 0; k <= j; ++k) t += s->L[i + (size_t)k * nv] * s->L[j + (size_t)k * nv];
+            s->H[i + (size_t)j * nv] = s->H[j + (size_t)i * nv] = t;
+        }
+    /* the factor of the full free set is L itself */
+    for (i = 0; i < nv; ++i) s->freel[i] = i;
+    s->nf = nv;
+    s->has_prev = 0;
+    s->status = 0;
+    s->iterations = 0;
+    s->n_fixed = 0;
+}
+
+void kbox_cold(kbox_t *s) { s->has_prev = 0; }
+
+/* Cholesky factor of H_FF for the free list, from scratch; 0 if a pivot is not positive */
+static int factor(kbox_t *s)
+{
+    int nv = s->nv, f = s->nf, i, j, k;
+    kqp_real *L = s->L;
+    const kqp_real *H = s->H;
+    for (j = 0; j < f; ++j) {
+        const kqp_real *hc = H + (size_t)s->freel[j] * nv;
+        kqp_real *lc = L + (size_t)j * nv;
+        for (i = j; i < f; ++i) lc[i] = hc[s->freel[i]];
+    }
+    for (k = 0; k < f; ++k) {
+        kqp_real *restrict lk = L + (size_t)k * nv, d = lk[k];
+        if (!(d > 0)) return 0;
+        d = KBOX_SQRT(d);
+        lk[k] = d;
+        d = 1 / d;
+        for (i = k + 1; i < f; ++i) lk[i] *= d;
+        for (j = k + 1; j < f; ++j) {
+            kqp_real *restrict lj = L + (size_t)j * nv, a = lk[j];
+            for (i = j; i < f; ++i) lj[i] -= a * lk[i];
+        }
+    }
+    return 1;
+}
+
+/* w = L^-1 w (first nf entries), column by column */
+static void lower_solve(const kbox_t *s, kqp_real *restrict w)
+{
+    int nv = s->nv, f = s->nf, i, k;
+    for (k = 0; k < f; ++k) {
+        const kqp_real *restrict lk = s->L + (size_t)k * nv;
+        kqp_real wk = w[k] / lk[k];
+        w[k] = wk;
+        for (i = k + 1; i < f; ++i) w[i] -= lk[i] * wk;
+    }
+}
+
+/* w = (L L')^-1 w */
+static void chol_solve(const kbox_t *s, kqp_real *restrict w)
+{
+    int nv = s->nv, i, k;
+    lower_solve(s, w);
+    for (k = s->nf - 1; k >= 0; --k) {
+        const kqp_real *restrict lk = s->L + (size_t)k * nv;
+        kqp_real t0 = w[k], t1 = 0;
+        for (i = k + 1; i + 1 < s->nf; i += 2) {
+            t0 -= lk[i] * w[i];
+            t1 -= lk[i + 1] * w[i + 1];
+        }
+        if (i < s->nf) t0 -= lk[i] * w[i];
+        w[k] = (t0 + t1) / lk[k];
+    }
+}
+
+/* free variable j: its row appended to the factor; 0 if the new pivot is not positive */
+static int chol_append(kbox_t *s, int j)
+{
+    int nv = s->nv, f = s->nf, k;
+    kqp_real *L = s->L, *w = s->v, d;
+    const kqp_real *hj = s->H + (size_t)j * nv;
+    for (k = 0; k < f; ++k) w[k] = hj[s->freel[k]];
+    lower_solve(s, w);
+    d = hj[j];
+    for (k = 0; k < f; ++k) {
+        d -= w[k] * w[k];
+        L[f + (size_t)k * nv] = w[k];
+    }
+    if (!(d > KBOX_PIVOT * hj[j])) return 0;
+    L[f + (size_t)f * nv] = KBOX_SQRT(d);
+    s->freel[f] = j;
+    s->nf = f + 1;
+    return 1;
+}
+
+/* fix the free variable at factor position p: its row and column deleted, and the trailing block
+ * L33 replaced by the factor of L33 L33' + l32 l32' (rank-one update by rotations) */
+static void chol_delete(kbox_t *s, int p)
+{
+    int nv = s->nv, f = s->nf, i, k;
+    kqp_real *L = s->L, *v = s->v;
+    for (i = p + 1; i < f; ++i) v[i - 1] = L[i + (size_t)p * nv];
+    for (k = 0; k < p; ++k) { /* row p out of the columns before p */
+        kqp_real *lk = L + (size_t)k * nv;
+        memmove(lk + p, lk + p + 1, sizeof(kqp_real) * (f - p - 1));
+    }
+    for (k = p + 1; k < f; ++k) /* the columns after p: one column left, one row up */
+        memmove(L + (size_t)(k - 1) * nv + (k - 1), L + (size_t)k * nv + k, sizeof(kqp_real) * (f - k));
+    for (k = p; k < f - 1; ++k) s->freel[k] = s->freel[k + 1];
+    f -= 1;
+    for (k = p; k < f; ++k) {
+        kqp_real *restrict lk = L + (size_t)k * nv, lkk = lk[k], r = KBOX_SQRT(lkk * lkk + v[k] * v[k]);
+        kqp_real cs = r / lkk, sn = v[k] / lkk, ic = 1 / cs;
+        lk[k] = r;
+        for (i = k + 1; i < f; ++i) {
+            kqp_real li = (lk[i] + sn * v[i]) * ic;
+            lk[i] = li;
+            v[i] = cs * v[i] - sn * li;
+        }
+    }
+    s->nf = f;
+}
+
+/* c += sign * H[:, j] (x_j - x_unc_j) over the listed variables, four columns per pass over c */
+static void update_c(kbox_t *s, const int *list, int n, kqp_real sign)
+{
+    int nv = s->nv, i, k = 0;
+    kqp_real *restrict c = s->c;
+    const kqp_real *H = s->H, *x = s->x, *xu = s->xunc;
+    for (; k + 4 <= n; k += 4) {
+        const kqp_real *restrict h0 = H + (size_t)list[k] * nv, *restrict h1 = H + (size_t)list[k + 1] * nv,
+                       *restrict h2 = H + (size_t)list[k + 2] * nv, *restrict h3 = H + (size_t)list[k + 3] * nv;
+        kqp_real a0 = sign * (x[list[k]] - xu[list[k]]), a1 = sign * (x[list[k + 1]] - xu[list[k + 1]]);
+        kqp_real a2 = sign * (x[list[k + 2]] - xu[list[k + 2]]), a3 = sign * (x[list[k + 3]] - xu[list[k + 3]]);
+        for (i = 0; i < nv; ++i) c[i] += (a0 * h0[i] + a1 * h1[i]) + (a2 * h2[i] + a3 * h3[i]);
+    }
+    for (; k < n; ++k) {
+        const kqp_real *restrict h = H + (size_t)list[k] * nv;
+        kqp_real a = sign * (x[list[k]] - xu[list[k]]);
+        for (i = 0; i < nv; ++i) c[i] += a * h[i];
+    }
+}
+
+/* the free set's factor for the states in s->state: the kept one with the variables that changed
+ * deleted and appended, or refactored when that is cheaper; 0 on a non-positive pivot */
+static int refresh_factor(kbox_t *s)
+{
+    int nv = s->nv, f = s->nf, *isfree = s->list, nchg = 0, i, k;
+    const int *st = s->state;
+    for (i = 0; i < nv; ++i) isfree[i] = 0;
+    for (k = 0; k < f; ++k) isfree[s->freel[k]] = 1;
+    for (i = 0; i < nv; ++i) nchg += isfree[i] != !st[i];
+    if (nchg == 0) return 1;
+    if (6L * nchg * (f + 1) < (long)f * f) { /* an update costs about f^2, a factorisation f^3 / 6 */
+        for (k = f - 1; k >= 0; --k)
+            if (st[s->freel[k]]) chol_delete(s, k);
+        for (i = 0; i < nv; ++i)
+            if (!st[i] && !isfree[i] && !chol_append(s, i)) return 0;
+        return 1;
+    }
+    s->nf = 0;
+    for (i = 0; i < nv; ++i)
+        if (!st[i]) s->freel[s->nf++] = i;
+    return factor(s);
+}
+
+/* multipliers of the fixed variables, g_j = c_j + H_jF (x - x_unc)_F (sign: made >= 0 when right);
+ * lists the wrong-signed ones (beyond dual_tol) in s->list, the worst first; returns their number */
+static int wrong_multipliers(kbox_t *s)
+{
+    int nv = s->nv, i, j, n = 0, jw = -1;
+    kqp_real *restrict xd = s->xd, worst = s->dual_tol;
+    const int *st = s->state;
+    for (i = 0; i < nv; ++i) xd[i] = st[i] ? 0 : s->x[i] - s->xunc[i];
+    for (j = 0; j < nv; ++j) {
+        const kqp_real *restrict hj = s->H + (size_t)j * nv;
+        kqp_real g, t0 = 0, t1 = 0, t2 = 0, t3 = 0;
+        if (!st[j]) continue;
+        for (i = 0; i + 4 <= nv; i += 4) {
+            t0 += hj[i] * xd[i];
+            t1 += hj[i + 1] * xd[i + 1];
+            t2 += hj[i + 2] * xd[i + 2];
+            t3 += hj[i + 3] * xd[i + 3];
+        }
+        for (; i < nv; ++i) t0 += hj[i] * xd[i];
+        g = s->c[j] + ((t0 + t1) + (t2 + t3));
+        if (st[j] == 2) g = -g; /* at an upper bound the multiplier is -g */
+        if (g < -s->dual_tol) {
+            s->list[n++] = j;
+            if (-g > worst) worst = -g, jw = n - 1;
+        }
+    }
+    if (jw > 0) { /* the worst first */
+        int t = s->list[0];
+        s->list[0] = s->list[jw];
+        s->list[jw] = t;
+    }
+    return n;
+}
+
+int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub)
+{
+    int nv = s->nv, m = s->stage_vars, i, k, n, iter = 0, projected = 0, freed = 0, fresh = 0;
+    kqp_real *x = s->x, *w = s->w;
+    int *st = s->state;
+    s->iterations = 0;
+    if (s->max_iter <= 0) {
+        s->status = KBOX_ITER_LIMIT;
+        return s->status;
+    }
+    for (i = 0; i < nv; ++i)
+        if (!(x_unc[i] == x_unc[i]) || !(x_unc[i] < KBOX_INF && x_unc[i] > -KBOX_INF)) {
+            s->status = KBOX_NUMERICAL;
+            s->has_prev = 0;
+            return s->status;
+        }
+    memcpy(s->xunc, x_unc, sizeof(kqp_real) * nv);
+    if (!s->has_prev) {
+        for (i = 0; i < nv; ++i) st[i] = 0;
+        memcpy(x, x_unc, sizeof(kqp_real) * nv);
+    } else if (m > 0 && m < nv && s->shift_next) { /* the plan one sample later: one stage earlier, the last repeated */
+        memmove(x, x + m, sizeof(kqp_real) * (nv - m));
+        memmove(st, st + m, sizeof(int) * (nv - m));
+    }
+    /* a feasible start: the fixed ones at their bound (a bound no longer finite frees it), the free ones clipped */
+    for (i = 0, n = 0; i < nv; ++i) {
+        if (st[i] == 1 && lb[i] <= -KBOX_INF) st[i] = 0;
+        if (st[i] == 2 && ub[i] >= KBOX_INF) st[i] = 0;
+        if (st[i] == 1)
+            x[i] = lb[i];
+        else if (st[i] == 2)
+            x[i] = ub[i];
+        else
+            x[i] = x[i] < lb[i] ? lb[i] : (x[i] > ub[i] ? ub[i] : x[i]);
+        s->c[i] = 0;
+        if (st[i]) s->list[n++] = i;
+    }
+    /* c = H_{:,A} (x_A - x_unc_A) */
+    update_c(s, s->list, n, 1);
+    for (;;) {
+        int f, blk = -1, bside = 0;
+        const int *fl; /* the free variables, in the order of w */
+        kqp_real alpha = 1;
+        /* the equality problem: (x - x_unc)_F = -H_FF^-1 c_F (n: some variable is fixed); without
+         * fixed variables x_unc itself, and the factor is brought up to date only when needed */
+        if (n > 0) {
+            if (!fresh) {
+                if (!refresh_factor(s)) goto numerical;
+                fresh = 1;
+            }
+            f = s->nf;
+            fl = s->freel;
+            for (k = 0; k < f; ++k) w[k] = -s->c[fl[k]];
+            chol_solve(s, w);
+        } else {
+            f = nv;
+            fl = s->order;
+            for (k = 0; k < nv; ++k) w[k] = 0;
+        }
+        for (k = 0; k < f; ++k) { /* w: the solution; alpha: the step to the first bound met */
+            int j = fl[k];
+            kqp_real xs = s->xunc[j] + w[k], a;
+            w[k] = xs;
+            if (xs < lb[j]) {
+                a = (lb[j] - x[j]) / (xs - x[j]);
+                if (a < alpha || blk < 0) alpha = a, blk = k, bside = 1;
+            } else if (xs > ub[j]) {
+                a = (ub[j] - x[j]) / (xs - x[j]);
+                if (a < alpha || blk < 0) alpha = a, blk = k, bside = 2;
+            }
+        }
+        if (blk >= 0) {
+            if (++iter > s->max_iter) goto limit;
+            n = 0;
+            if (projected < s->block_steps) { /* every free variable beyond a bound fixed there, the rest at the solution */
+                ++projected;
+                for (k = 0; k < f; ++k) {
+                    int j = fl[k];
+                    x[j] = w[k] < lb[j] ? lb[j] : (w[k] > ub[j] ? ub[j] : w[k]);
+                    if (w[k] < lb[j] || w[k] > ub[j]) {
+                        st[j] = w[k] < lb[j] ? 1 : 2;
+                        s->list[n++] = j;
+                    }
+                }
+            } else { /* the step to the first bound met, which is fixed */
+                int jb = fl[blk];
+                if (!(alpha > 0)) alpha = 0;
+                for (k = 0; k < f; ++k) x[fl[k]] += alpha * (w[k] - x[fl[k]]);
+                x[jb] = bside == 1 ? lb[jb] : ub[jb];
+                st[jb] = bside;
+                s->list[n++] = jb;
+            }
+            if (fresh) /* (fl is the factor's list) */
+                for (k = f - 1; k >= 0; --k)
+                    if (st[s->freel[k]]) chol_delete(s, k);
+            update_c(s, s->list, n, 1);
+            n = 1;
+            continue;
+        }
+        for (k = 0; k < f; ++k) x[fl[k]] = w[k];
+        if (f == nv) break; /* nothing fixed: x = x_unc */
+        n = wrong_multipliers(s);
+        if (n == 0) break;
+        if (++iter > s->max_iter) goto limit;
+        if (freed++ >= s->block_steps) n = 1; /* the worst only */
+        update_c(s, s->list, n, -1);
+        for (k = 0; k < n; ++k) {
+            st[s->list[k]] = 0;
+            if (!chol_append(s, s->list[k])) goto numerical;
+        }
+        n = f + n < nv;
+    }
+    { /* the next warm start: moved if that would have fitted this solution better than unmoved */
+        int d_same = 0, d_moved = 0, shift = s->has_prev && m > 0 && m < nv;
+        for (i = 0, n = 0; i < nv; ++i) {
+            if (!(x[i] == x[i])) goto numerical;
+            n += st[i] != 0;
+            if (shift) {
+                d_same += st[i] != s->prev[i];
+                d_moved += st[i] != s->prev[i + m < nv ? i + m : i];
+            }
+        }
+        if (shift) s->shift_next = d_moved <= d_same;
+    }
+    memcpy(s->prev, st, sizeof(int) * nv);
+    s->n_fixed = n;
+    s->iterations = iter;
+    s->status = KBOX_SOLVED;
+    s->has_prev = 1;
+    return s->status;
+limit:
+    s->iterations = s->max_iter;
+    s->status = KBOX_ITER_LIMIT;
+    s->has_prev = 0;
+    return s->status;
+numerical:
+    s->iterations = iter;
+    s->status = KBOX_NUMERICAL;
+    s->has_prev = 0;
+    s->nf = 0; /* the factor is rebuilt at the next solve */
+    return s->status;
+}
+
+void kbox_duals(const kbox_t *s, kqp_real *dual)
+{
+    int nv = s->nv, i, j;
+    for (i = 0; i < nv; ++i) dual[i] = 0;
+    if (s->status != KBOX_SOLVED) return;
+    for (j = 0; j < nv; ++j) { /* H x + q + dual = 0: dual_j = -g_j = -(H (x - x_unc))_j */
+        const kqp_real *hj = s->H + (size_t)j * nv;
+        kqp_real g = 0;
+        if (!s->state[j]) continue;
+        for (i = 0; i < nv; ++i) g += hj[i] * (s->x[i] - s->xunc[i]);
+        dual[j] = -g;
+    }
+}
