@@ -19,6 +19,20 @@ and block-diagonalised by the Sylvester solution ``T11 X - X T22 = -T12``. The m
 C (Q2 + Q1 X))`` is balanced and truncated. The reduced coordinates are
 ``z_r = [(Q1^T - X Q2^T) z; W_r^T Q2^T z]``: a fixed linear map of the lifted state, so ``lift``
 still maps measurement histories straight to them.
+
+Frequency-limited balancing (``band_hz``; Gawronski & Juang 1990, *Int. J. Systems Sci.* 21;
+Gugercin & Antoulas 2004, *Int. J. Control* 77, sec. 4) replaces the Gramians by their share of
+the band ``|theta| <= Omega = 2 pi band_hz dt``,
+``W_c(Omega) = (1/2pi) int_{-Omega}^{Omega} (e^{j theta} I - A)^{-1} B B^T (e^{j theta} I - A)^{-H} d theta``
+(and ``W_o(Omega)`` alike), which in closed form is
+
+``W_c(Omega) = (Omega/pi) W_c + L W_c + W_c L^T``, ``W_o(Omega) = (Omega/pi) W_o + L^T W_o + W_o L``,
+``L = -(1/pi) Im log(I - e^{j Omega} A)``
+
+(from ``B B^T = W_c - A W_c A^T`` and ``(1/2pi) int (e^{j theta} I - A)^{-1} A d theta = L``); at
+the Nyquist frequency ``L = 0`` and the ordinary Gramians come back. The reduced model then
+matches the full one inside the band (the arm's closed loop: 0-1 Hz) at the price of the
+frequencies above it; the ``H_inf`` bound of ordinary balanced truncation does not hold.
 """
 
 from __future__ import annotations
@@ -68,8 +82,41 @@ def marginal_split(A: np.ndarray, margin: float = MARGINAL_MARGIN) -> tuple[np.n
     return T[:k, :k], T[k:, k:], Q1, Q2 + Q1 @ X, Q1.T - X @ Q2.T
 
 
-def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: float = MARGINAL_MARGIN) -> tuple[
-        np.ndarray, np.ndarray, dict[str, Any]]:
+def band_gramians(A: np.ndarray, B: np.ndarray, C: np.ndarray, omega: float | None = None) -> tuple[
+        np.ndarray, np.ndarray]:
+    """Controllability and observability Gramians of a stable ``(A, B, C)``, over ``|theta| <= omega`` if given.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, n)
+        Spectral radius below 1.
+    B : ndarray, shape (n, m)
+    C : ndarray, shape (p, n)
+    omega : float, optional
+        Band edge in radians per sample, ``0 < omega <= pi`` (``2 pi f dt`` for ``f`` in Hz);
+        None: the whole circle (the ordinary Gramians).
+
+    Returns
+    -------
+    Wc, Wo : ndarray, shape (n, n)
+        Symmetric positive semi-definite (the module docstring's closed form).
+    """
+    Wc = scipy.linalg.solve_discrete_lyapunov(A, B @ B.T)
+    Wo = scipy.linalg.solve_discrete_lyapunov(A.T, C.T @ C)
+    if omega is None or omega >= np.pi:
+        return Wc, Wo
+    n = A.shape[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # logm's own accuracy estimate
+        log = scipy.linalg.logm(np.eye(n) - np.exp(1j * omega) * A)
+    L = -np.imag(log) / np.pi
+    Wc_b = omega / np.pi * Wc + L @ Wc + Wc @ L.T
+    Wo_b = omega / np.pi * Wo + L.T @ Wo + Wo @ L
+    return 0.5 * (Wc_b + Wc_b.T), 0.5 * (Wo_b + Wo_b.T)
+
+
+def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: float = MARGINAL_MARGIN,
+                       band_hz: float | None = None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Basis ``T (n, r)`` and projector ``P (r, n)`` (``P T = I``) of balanced truncation.
 
     Parameters
@@ -85,17 +132,28 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
         that steady state).
     margin : float
         Modes with ``|lambda| >= 1 - margin`` are kept exactly.
+    band_hz : float, optional
+        Frequency-limited balancing over ``0 .. band_hz`` Hz (the module docstring),
+        ``0 < band_hz <= 1 / (2 dt)``; None (default): ordinary balanced truncation.
 
     Returns
     -------
     T, P : ndarray
     info : dict
-        ``n_marginal``, ``hankel_singular_values`` (the stable part's, leading 50),
-        ``error_bound`` (``2 sum`` of the dropped ones: a bound on the stable part's
-        ``H_inf`` error, output units per input unit).
+        ``n_marginal``, ``hankel_singular_values`` (the stable part's, leading 50; the
+        band-limited ones with ``band_hz``), ``error_bound`` (``2 sum`` of the dropped ones: a
+        bound on the stable part's ``H_inf`` error, output units per input unit; None with
+        ``band_hz``, where no such bound holds), ``band_hz``.
     """
     A, B, C = (np.asarray(getattr(model, k), dtype=float) for k in ("A", "B", "C"))
     n = A.shape[0]
+    omega = None
+    if band_hz is not None:
+        nyquist = 0.5 / float(model.dt)
+        if not (np.isfinite(band_hz) and 0.0 < band_hz <= nyquist):
+            raise KoopmpcError(f"band_hz must be in (0, {nyquist:g}] Hz (the Nyquist frequency of dt = "
+                               f"{float(model.dt):g} s), got {band_hz}")
+        omega = 2.0 * np.pi * float(band_hz) * float(model.dt)
     T11, T22, basis_m, basis_s, proj_m = marginal_split(A, margin)
     k = T11.shape[0]
     if n_states < k:
@@ -109,8 +167,7 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
     if T22.shape[0] == 0 or r_s == 0:
         T_r, W_r, hsv = np.zeros((n - k, 0)), np.zeros((n - k, 0)), np.zeros(0)
     else:
-        Wc = scipy.linalg.solve_discrete_lyapunov(T22, Bs @ Bs.T)
-        Wo = scipy.linalg.solve_discrete_lyapunov(T22.T, Cs.T @ Cs)
+        Wc, Wo = band_gramians(T22, Bs, Cs, omega)
         Lc, Lo = _psd_factor(Wc), _psd_factor(Wo)
         U, hsv, Vt = np.linalg.svd(Lo.T @ Lc)
         if r_s > int(np.sum(hsv > hsv[0] * 1e-14)):
@@ -119,7 +176,8 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
         scale = 1.0 / np.sqrt(hsv[:r_s])
         T_r, W_r = Lc @ Vt[:r_s].T * scale, Lo @ U[:, :r_s] * scale
     info["hankel_singular_values"] = [float(s) for s in hsv[:50]]
-    info["error_bound"] = float(2.0 * hsv[r_s:].sum()) if hsv.size else 0.0
+    info["error_bound"] = None if omega is not None else float(2.0 * hsv[r_s:].sum()) if hsv.size else 0.0
+    info["band_hz"] = None if band_hz is None else float(band_hz)
     info["centred"] = False
     if data is not None and k > 0 and T22.shape[0] > 0:
         from koopmpc.data import Dataset

@@ -75,6 +75,7 @@ def reduce(
     spectrum: Spectrum | None = None,
     steady_state: bool = False,
     lift: Literal["auto", "projection", "regression"] = "auto",
+    band_hz: float | None = None,
 ) -> KoopmanModel:
     """Reduce a Koopman model to ``n_modes`` states: its most important modes (paper) or its data's POD.
 
@@ -125,6 +126,11 @@ def reduce(
         ``"projection"``: the truncation's projector ``z_r = P z``; ``"regression"``: the
         least-squares state estimate of :func:`koopmpc.spectral.balanced.regression_lift`
         (needs ``data``); ``"auto"``: regression when ``data`` is a Dataset.
+    band_hz : float, optional
+        ``method="balanced"`` only: balance the Gramians of the band ``0 .. band_hz`` Hz
+        (frequency-limited balanced truncation, :mod:`koopmpc.spectral.balanced`) instead of
+        all frequencies; None (default): ordinary balanced truncation. See docs/reduction.md
+        for what it changes on the simulated arm.
 
     Returns
     -------
@@ -175,8 +181,11 @@ def reduce(
         raise KoopmpcError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
     if lift not in ("auto", "projection", "regression"):
         raise KoopmpcError(f"lift must be 'auto', 'projection' or 'regression', got {lift!r}")
+    if band_hz is not None and method != "balanced":
+        raise KoopmpcError(f"band_hz applies to method='balanced' only, got method={method!r}")
     if method in ("pod", "balanced"):
-        return _reduce_projection(model, n_modes, data, method, steady_state=bool(steady_state), lift=lift)
+        return _reduce_projection(model, n_modes, data, method, steady_state=bool(steady_state), lift=lift,
+                                  band_hz=band_hz)
     if steady_state:
         raise KoopmpcError("steady_state=True applies to method='pod' only")
     if by not in ("power", "magnitude", "frequency"):
@@ -301,7 +310,7 @@ def _eigen_pairs(A: np.ndarray) -> list[list[float]]:
 
 
 def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, steady_state: bool,
-                       lift: str = "auto") -> KoopmanModel:
+                       lift: str = "auto", band_hz: float | None = None) -> KoopmanModel:
     """``method="pod"`` and ``method="balanced"`` of :func:`reduce`: ``A_r = P A T`` for a basis ``T``."""
     from koopmpc.spectral.balanced import balanced_reduction
     from koopmpc.spectral.pod import pod_reduction
@@ -313,8 +322,16 @@ def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, s
     else:
         if steady_state:
             raise KoopmpcError("steady_state=True applies to method='pod' only")
-        T, P, info = balanced_reduction(model, r, data if isinstance(data, Dataset) else None)
+        T, P, info = balanced_reduction(model, r, data if isinstance(data, Dataset) else None, band_hz=band_hz)
     A_r = P @ model.A @ T
+    if band_hz is not None:
+        from koopmpc.spectral.balanced import MARGINAL_MARGIN
+
+        n_outer = int(np.sum(np.abs(np.linalg.eigvals(A_r)) >= 1.0 - MARGINAL_MARGIN))
+        if n_outer > info["n_marginal"]:
+            warnings.warn(f"frequency-limited balancing (band_hz = {band_hz:g}) left {n_outer - info['n_marginal']} "
+                          f"reduced eigenvalues of the stable part at |lambda| >= {1 - MARGINAL_MARGIN:g}: "
+                          f"the reduced model may be unstable; try a wider band", NumericalWarning, stacklevel=3)
     reduced = _projected_model(model, A_r, P, T)
     info["lift"] = "projection"
     if lift == "regression" and (method != "balanced" or not isinstance(data, Dataset) or model.observables is None):
