@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from koopmpc import _memory
 from koopmpc.errors import ModelFileError
 
 #: Archives larger than this are refused before reading (none of koopmpc's files come close).
@@ -73,18 +74,16 @@ def _check_declared_size(path: Path, kind: str) -> None:
     """Refuse an archive whose entries would not fit in memory once decompressed (a zip bomb)."""
     import zipfile
 
-    from koopmpc._memory import MEMORY_FRACTION, available_bytes, format_bytes
-
     try:
         with zipfile.ZipFile(path) as archive:
             total = sum(info.file_size for info in archive.infolist())
     except Exception:  # not a zip archive (np.load reports it) or a damaged directory
         return
-    avail = available_bytes()
-    if avail is not None and total > MEMORY_FRACTION * avail:
+    avail = _memory.available_bytes()  # looked up on the module: tests stand in a small machine
+    if avail is not None and total > _memory.MEMORY_FRACTION * avail:
         raise ModelFileError(
-            f"{where(path)} declares {format_bytes(total)} of content, more than the memory available "
-            f"({format_bytes(avail)}); it is not a {kind} file this machine can read"
+            f"{where(path)} declares {_memory.format_bytes(total)} of content, more than the memory available "
+            f"({_memory.format_bytes(avail)}); it is not a {kind} file this machine can read"
         )
 
 

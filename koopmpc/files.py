@@ -32,6 +32,7 @@ from typing import IO, Any
 
 import numpy as np
 
+from koopmpc._json import to_jsonable
 from koopmpc.errors import KoopmpcError
 
 __all__ = [
@@ -151,8 +152,6 @@ def write_text_atomic(path: str | Path, text: str, *, encoding: str = "utf-8") -
 
 def write_json_atomic(path: str | Path, obj: Any, *, indent: int | None = 2) -> Path:
     """Write ``obj`` as JSON atomically; numpy values become plain numbers, NaN/inf become null."""
-    from koopmpc._json import to_jsonable
-
     return write_text_atomic(path, json.dumps(to_jsonable(obj), indent=indent, allow_nan=False) + "\n")
 
 

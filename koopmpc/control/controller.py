@@ -43,6 +43,10 @@ from koopmpc.control.model_check import (
 )
 from koopmpc.control.mpc import MPC
 from koopmpc.errors import KoopmpcError, ModelFileError, NumericalWarning
+from koopmpc.estimation.kalman import LiftedKalmanFilter
+from koopmpc.estimation.noise import noise_model
+from koopmpc.files import savez_atomic
+from koopmpc.model import KoopmanModel
 
 __all__ = ["ControllerStatus", "KoopmanController", "ModelCheck", "model_check"]  # the check re-exported
 
@@ -241,8 +245,6 @@ class KoopmanController:
         play_deadband: float = 0.0,
         **mpc_options: Any,
     ) -> None:
-        from koopmpc.estimation import LiftedKalmanFilter
-        from koopmpc.estimation.noise import noise_model
 
         if not isinstance(input_map, InputMap):
             raise KoopmpcError(f"input_map must be an InputMap, got {type(input_map).__name__}")
@@ -490,7 +492,6 @@ class KoopmanController:
         content["config"] = np.array(json.dumps(config))
         content["format"] = np.array(CONTROLLER_FORMAT)
         content["format_version"] = np.array(CONTROLLER_FORMAT_VERSION)
-        from koopmpc.files import savez_atomic
 
         return savez_atomic(path, **content)  # never a half-written file under the final name
 
@@ -503,7 +504,6 @@ class KoopmanController:
         ModelFileError
             Missing or unreadable file, another format or version.
         """
-        from koopmpc.model import KoopmanModel
 
         path = Path(path)
         if not path.is_file():

@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Any
 
 from koopmpc.errors import require
+from koopmpc.files import save_figure_atomic
 
 
 def pyplot() -> Any:
@@ -25,8 +26,6 @@ def pyplot() -> Any:
 
 def save_figure(fig: Any, path: str | Path, *, dpi: int = 130) -> Path:
     """Save ``fig`` as PNG at ``path`` (parents created, written atomically), close it and return the path."""
-    from koopmpc.files import save_figure_atomic
-
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
