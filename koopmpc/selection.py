@@ -49,6 +49,7 @@ from koopmpc.files import atomic_open, write_text_atomic
 from koopmpc.fit import HDMDAccumulator, delay_window_positions, window_gram
 from koopmpc.model import KoopmanModel
 from koopmpc.observables import Delays, Observable
+from koopmpc.parallel import Executor, get_executor
 from koopmpc.prediction import PredictionErrors, check_horizons, prediction_errors, range_of_outputs
 from koopmpc.selection_space import (
     DEFAULT_DELAYS,
@@ -388,8 +389,6 @@ def select(
     >>> result.best["description"]
     'Delays(n_delays=1, input_delays=1), ridge=0'
     """
-    from koopmpc.parallel import Executor, get_executor
-
     if not isinstance(data, Dataset):
         raise KoopmpcError(f"data must be a koopmpc.Dataset, got {type(data).__name__}")
     if validation is not None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from koopmpc.errors import KoopmpcError
 from koopmpc.plotting._common import pyplot, save_figure
+from koopmpc.spectral.reduce import reduced_modes
 from koopmpc.spectral.spectrum import Spectrum
 
 KEPT_COLOR = "tab:green"  # the paper's colour for the kept modes
@@ -250,8 +251,6 @@ def plot_output_modes(
     -------
     Path
     """
-    from koopmpc.spectral.reduce import reduced_modes
-
     plt = pyplot()
     fig, axes = plt.subplots(1, len(models), figsize=(3.6 * max(1, len(models)), 3.4), squeeze=False, sharey=True)
     for ax, (label, model) in zip(axes[0], models.items()):
