@@ -269,6 +269,19 @@ int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const k
             return s->status;
         }
     memcpy(s->xunc, x_unc, sizeof(kqp_real) * nv);
+    if (!s->has_prev || s->n_fixed == 0) { /* nothing fixed before (nor after the move): x_unc, if within the bounds */
+        for (i = 0; i < nv; ++i)
+            if (x_unc[i] < lb[i] || x_unc[i] > ub[i]) break;
+        if (i == nv) {
+            if (!s->has_prev)
+                for (i = 0; i < nv; ++i) st[i] = s->prev[i] = 0;
+            memcpy(x, x_unc, sizeof(kqp_real) * nv);
+            s->n_fixed = 0;
+            s->status = KBOX_SOLVED;
+            s->has_prev = 1;
+            return s->status;
+        }
+    }
     if (!s->has_prev) {
         for (i = 0; i < nv; ++i) st[i] = 0;
         memcpy(x, x_unc, sizeof(kqp_real) * nv);
