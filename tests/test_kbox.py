@@ -53,7 +53,7 @@ def test_box_qp_from_its_solution_over_a_warm_started_sequence(seed, N, m, degen
     nv = N * m
     H = _spd(rng, nv)
     lo, hi = -rng.uniform(0.5, 1.5, nv), rng.uniform(0.5, 1.5, nv)
-    solver = KQPSolver(stage_vars=m)
+    solver = KQPSolver(stage_vars=m, box_pause=0)
     solver.setup(H, None, lo, hi)
     for rep in range(5):
         q, x_true, dual_true = _qp_with_solution(rng, H, lo, hi, degenerate=degenerate)
@@ -68,7 +68,7 @@ def test_diagonal_hessian_gives_the_clipped_minimiser_with_ties():
     h = np.array([1.0, 1.0, 2.0, 2.0, 1.0, 4.0])
     H = np.diag(h)
     lo, hi = -np.ones(6), np.ones(6)
-    solver = KQPSolver(stage_vars=2)
+    solver = KQPSolver(stage_vars=2, box_pause=0)
     solver.setup(H, None, lo, hi)
     for q in (np.array([3.0, 3.0, -4.0, -4.0, 1.0, 0.0]), np.array([-3.0, 3.0, 2.0, -2.0, -1.0, 8.0]), np.zeros(6)):
         x, _ = _solve(solver, q, lo, hi)
@@ -83,7 +83,7 @@ def test_random_box_qps_equal_daqp(seed, nv, scale):
 
     rng = np.random.default_rng(seed)
     H = _spd(rng, nv, cond=10 ** rng.uniform(0, 4))
-    solver = KQPSolver(stage_vars=0)
+    solver = KQPSolver(stage_vars=0, box_pause=0)
     lo, hi = -rng.random(nv), rng.random(nv)
     lo[rng.random(nv) < 0.1], hi[rng.random(nv) < 0.1] = -np.inf, np.inf
     solver.setup(H, None, lo, hi)
@@ -105,7 +105,7 @@ def test_warm_start_from_the_opposite_active_set():
     nv = 30
     H = _spd(rng, nv, cond=100.0)
     lo, hi = np.zeros(nv), np.ones(nv)
-    solver = KQPSolver(stage_vars=3)
+    solver = KQPSolver(stage_vars=3, box_pause=0)
     solver.setup(H, None, lo, hi)
     x_up = np.ones(nv)
     x, _ = _solve(solver, -H @ x_up - 1.0, lo, hi, warm=False)
@@ -127,7 +127,7 @@ def test_box_path_and_dual_method_agree_and_rows_use_the_dual_method():
     nv = 24
     H = _spd(rng, nv)
     lo, hi = -np.ones(nv), np.ones(nv)
-    box, dual = KQPSolver(stage_vars=3), KQPSolver(stage_vars=3)
+    box, dual = KQPSolver(stage_vars=3, box_pause=0), KQPSolver(stage_vars=3)
     box.setup(H, None, lo, hi)
     dual.setup(H, None, lo, hi)
     dual._s.use_box = 0
@@ -153,3 +153,28 @@ def test_no_iterations_allowed_fails_and_the_box_path_reports_its_limit():
     solver.set_limits(max_iter=0, time_limit=None)
     x, info = solver.solve(rng.standard_normal(6), None, None, None)
     assert not info.success and info.status == "iteration limit reached"
+
+
+def test_dear_box_solves_pause_for_the_dual_method_and_stay_exact():
+    """Unrelated QPs with few bounds active (the free set changes all over at every solve, so kbox refactors
+    each time): after three dear solves the dual method takes box_pause solves, then kbox again, every
+    solution DAQP's."""
+    import daqp
+
+    rng = np.random.default_rng(0)
+    nv = 60
+    H = _spd(rng, nv)
+    lo, hi = -np.ones(nv), np.ones(nv)
+    solver = KQPSolver(stage_vars=3, box_pause=5)
+    solver.setup(H, None, lo, hi)
+    methods = []
+    for _ in range(20):
+        q = 0.01 * rng.standard_normal(nv)
+        x, info = solver.solve(q, lo, hi, (None, None))
+        assert info.success
+        methods.append(int(solver._s.method))
+        ref, _, flag, _ = daqp.solve(H, q, np.zeros((0, nv)), hi, lo, np.zeros(nv, np.intc), primal_tol=1e-12)
+        assert flag == 1
+        np.testing.assert_allclose(x, ref, atol=1e-9)
+    pattern = "".join(map(str, methods))
+    assert "1112" in pattern and "21" in pattern, pattern  # kbox, the pause, kbox again

@@ -39,7 +39,9 @@ class _KBOX(ctypes.Structure):
         ("dual_tol", ctypes.c_double),
         *[(name, ctypes.c_void_p) for name in ("H", "L", "x", "c", "w", "v", "xd", "xunc", "state", "freel", "list",
                                                "order", "prev")],
-        *[(name, ctypes.c_int) for name in ("nf", "has_prev", "shift_next", "status", "iterations", "n_fixed")],
+        *[(name, ctypes.c_int) for name in ("nf", "has_prev", "shift_next", "status", "iterations", "n_fixed",
+                                             "d_same")],
+        ("work", ctypes.c_long),
     ]  # fmt: skip
 
 
@@ -52,7 +54,8 @@ class _KQP(ctypes.Structure):
         *[(name, ctypes.c_void_p) for name in ("J", "R", "Hinv", "x", "d", "z", "r", "u", "tmp", "slack", "dummy",
                                                "act", "pos", "list")],
         ("nact", ctypes.c_int), ("status", ctypes.c_int), ("iterations", ctypes.c_int),
-        ("iterations_prev", ctypes.c_int), ("method", ctypes.c_int), ("use_box", ctypes.c_int), ("box", _KBOX),
+        ("iterations_prev", ctypes.c_int), ("method", ctypes.c_int), ("use_box", ctypes.c_int),
+        ("box_pause", ctypes.c_int), ("box_bad", ctypes.c_int), ("box_off", ctypes.c_int), ("box", _KBOX),
     ]  # fmt: skip
 
 
@@ -112,9 +115,12 @@ class KQPSolver:
         See ``stage_vars``.
     box : bool
         Solve a QP without general rows with the box-only primal method first (the default). Off:
-        the dual method alone, which is faster on plans that alternate between their bounds from
-        one stage to the next (the free set then changes at every stage, and the primal method
-        refactors; ``docs/benchmarks.md``, export).
+        the dual method alone.
+    box_pause : int
+        Solves handed to the dual method after three in a row in which the box-only method worked
+        more than twice as hard as the dual method would have by an estimate from the set's changes
+        (a plan whose free set changes at every stage, refactored each time, as when it alternates
+        between its bounds from stage to stage; ``docs/benchmarks.md``, export); 0: never.
 
     Notes
     -----
@@ -126,10 +132,11 @@ class KQPSolver:
     name = "kqp"
     wants_warm_guess = False  # keeps its own active set
 
-    def __init__(self, tol: float = 1e-11, stage_vars: int = 0, shift_after: int = 8, box: bool = True) -> None:
+    def __init__(self, tol: float = 1e-11, stage_vars: int = 0, shift_after: int = 8, box: bool = True,
+                 box_pause: int = 50) -> None:
         self.tol = float(tol)
         self.stage_vars, self.shift_after = int(stage_vars), int(shift_after)
-        self.box = bool(box)
+        self.box, self.box_pause = bool(box), max(0, int(box_pause))
         self._max_iter = 1000
         self._s: _KQP | None = None
 
@@ -152,6 +159,7 @@ class KQPSolver:
                             self._mem.ctypes.data, self._imem.ctypes.data)
         self._s.tol = self.tol
         self._s.use_box = int(self.box and nr == 0)
+        self._s.box_pause = self.box_pause
         if self.stage_vars > 0:
             if nv % self.stage_vars:
                 raise KoopmpcError(f"stage_vars = {self.stage_vars} does not divide the {nv} variables")

@@ -77,10 +77,13 @@ def _shift_after(mpc: Any) -> int:
     return SHIFT_AFTER
 
 
-def _qp_box(mpc: Any) -> int:
-    """Whether box-only QPs go to the primal method first: the Python backend's choice when it is ``kqp``, else yes."""
+def _qp_box(mpc: Any) -> tuple[int, int]:
+    """Box-only QPs to the primal method first, and its pause (``KQPSolver``'s ``box``, ``box_pause``): the Python
+    backend's when it is ``kqp``, else the defaults."""
     backend = getattr(mpc, "backend", None)
-    return int(getattr(backend, "box", True)) if getattr(backend, "name", None) == "kqp" else 1
+    if getattr(backend, "name", None) == "kqp":
+        return int(getattr(backend, "box", True)), int(getattr(backend, "box_pause", 50))
+    return 1, 50
 
 
 def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]:
@@ -183,7 +186,8 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "NCOPY": int(copy_dst.size), "NCOPYRUNS": int(run_start.size), "NHCOLS": int(h_cols.size),
         "NHUNIT": int(h_unit_cols.size),
         "NFCOLS": int(f_cols.size), "F_CONTIGUOUS": int(f_contiguous),
-        "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc), "QP_BOX": _qp_box(mpc),
+        "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc), "QP_BOX": _qp_box(mpc)[0],
+        "QP_BOX_PAUSE": _qp_box(mpc)[1],
         "PLAY": int(play > 0), "PREVIEW": int(bool(preview)),
     }  # fmt: skip
     real, integer = "kqp_real", "int"

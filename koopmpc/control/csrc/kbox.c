@@ -68,6 +68,8 @@ void kbox_setup(kbox_t *s, int nv, const kqp_real *J0, kqp_real *mem, int *imem)
     s->status = 0;
     s->iterations = 0;
     s->n_fixed = 0;
+    s->d_same = nv;
+    s->work = 0;
 }
 
 void kbox_cold(kbox_t *s) { s->has_prev = 0; }
@@ -76,6 +78,7 @@ void kbox_cold(kbox_t *s) { s->has_prev = 0; }
 static int factor(kbox_t *s)
 {
     int nv = s->nv, f = s->nf, i, j, k;
+    s->work += (long)f * f * f / 6 + f * f;
     kqp_real *L = s->L;
     const kqp_real *H = s->H;
     for (j = 0; j < f; ++j) {
@@ -111,8 +114,9 @@ static void lower_solve(const kbox_t *s, kqp_real *restrict w)
 }
 
 /* w = (L L')^-1 w */
-static void chol_solve(const kbox_t *s, kqp_real *restrict w)
+static void chol_solve(kbox_t *s, kqp_real *restrict w)
 {
+    s->work += (long)s->nf * s->nf;
     int nv = s->nv, i, k;
     lower_solve(s, w);
     for (k = s->nf - 1; k >= 0; --k) {
@@ -133,6 +137,7 @@ static int chol_append(kbox_t *s, int j)
     int nv = s->nv, f = s->nf, k;
     kqp_real *L = s->L, *w = s->v, d;
     const kqp_real *hj = s->H + (size_t)j * nv;
+    s->work += (long)f * f / 2 + f;
     for (k = 0; k < f; ++k) w[k] = hj[s->freel[k]];
     lower_solve(s, w);
     d = hj[j];
@@ -153,6 +158,7 @@ static void chol_delete(kbox_t *s, int p)
 {
     int nv = s->nv, f = s->nf, i, k;
     kqp_real *L = s->L, *v = s->v;
+    s->work += 2L * (f - p) * (f - p) + (long)p * (f - p);
     for (i = p + 1; i < f; ++i) v[i - 1] = L[i + (size_t)p * nv];
     for (k = 0; k < p; ++k) { /* row p out of the columns before p */
         kqp_real *lk = L + (size_t)k * nv;
@@ -181,6 +187,7 @@ static void update_c(kbox_t *s, const int *list, int n, kqp_real sign)
     int nv = s->nv, i, k = 0;
     kqp_real *restrict c = s->c;
     const kqp_real *H = s->H, *x = s->x, *xu = s->xunc;
+    s->work += (long)n * nv;
     for (; k + 4 <= n; k += 4) {
         const kqp_real *restrict h0 = H + (size_t)list[k] * nv, *restrict h1 = H + (size_t)list[k + 1] * nv,
                        *restrict h2 = H + (size_t)list[k + 2] * nv, *restrict h3 = H + (size_t)list[k + 3] * nv;
@@ -226,6 +233,7 @@ static int wrong_multipliers(kbox_t *s)
     kqp_real *restrict xd = s->xd, worst = s->dual_tol;
     const int *st = s->state;
     for (i = 0; i < nv; ++i) xd[i] = st[i] ? 0 : s->x[i] - s->xunc[i];
+    s->work += (long)s->nv * (s->nv - s->nf);
     for (j = 0; j < nv; ++j) {
         const kqp_real *restrict hj = s->H + (size_t)j * nv;
         kqp_real g, t0 = 0, t1 = 0, t2 = 0, t3 = 0;
@@ -258,6 +266,7 @@ int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const k
     kqp_real *x = s->x, *w = s->w;
     int *st = s->state;
     s->iterations = 0;
+    s->work = 0;
     if (s->max_iter <= 0) {
         s->status = KBOX_ITER_LIMIT;
         return s->status;
@@ -388,6 +397,7 @@ int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const k
             }
         }
         if (shift) s->shift_next = d_moved <= d_same;
+        s->d_same = shift ? d_same : nv;
     }
     memcpy(s->prev, st, sizeof(int) * nv);
     s->n_fixed = n;

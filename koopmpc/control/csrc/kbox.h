@@ -63,6 +63,8 @@ typedef struct {
     int nf, has_prev, shift_next;
     /* outcome of the last solve */
     int status, iterations, n_fixed;
+    int d_same;          /* variables whose state differs from the previous solution's (nv: none known) */
+    long work;           /* multiply-adds of the solve, estimated from the sizes of its operations */
 } kbox_t;
 
 /* Set up on the caller's memory from J0 = L^-T (upper triangular, column-major) of H = L L'. */

@@ -55,6 +55,8 @@ void kqp_setup(kqp_t *s, int nv, int nr, const kqp_real *J0, const int *row_ptr,
     s->iterations = 0;
     s->method = 0;
     s->use_box = nr == 0;
+    s->box_bad = s->box_off = 0;
+    s->box_pause = KQP_BOX_PAUSE;
     if (nr == 0) /* kbox's memory after kqp's */
         kbox_setup(&s->box, nv, J0, s->dummy + nv, s->list + 2 * (nv + nr));
     { /* H^-1 = J0 J0' (J0 upper triangular): entry (a, b) sums over the columns j >= max(a, b) */
@@ -418,7 +420,9 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
     kqp_real *x = s->x;
     s->iterations_prev = s->iterations;
     s->iterations = 0;
-    if (s->use_box && s->nr == 0) {
+    if (s->use_box && s->nr == 0 && s->box_off > 0) { /* the dual method's turn; then kbox again, cold */
+        if (--s->box_off == 0) kbox_cold(&s->box);
+    } else if (s->use_box && s->nr == 0) {
         s->method = 1;
         s->box.max_iter = s->max_iter;
         s->box.stage_vars = s->stage_vars;
@@ -426,6 +430,20 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
             memcpy(x, s->box.x, sizeof(kqp_real) * nv);
             s->iterations = s->box.iterations;
             s->status = KQP_SOLVED;
+            { /* kbox's work against an estimate of the dual method's from the last set (an addition or
+               * removal for each variable whose state changed, about nv k each): 3 solves in a row of more
+               * than twice that (a plan whose free set changes at every stage, refactored each time) hand
+               * the next box_pause solves to the dual method */
+                long a = s->box.n_fixed, dual = (long)(s->box.d_same + 1) * nv * (a + 1) + a * a;
+                s->box_bad = s->box.work > 2 * dual ? s->box_bad + 1 : 0;
+                if (s->box_bad >= 3 && s->box_pause > 0) {
+                    s->box_bad = 0;
+                    s->box_off = s->box_pause;
+                    s->nact = 0;
+                    for (i = 0; i < nc; ++i) s->pos[i] = -1;
+                    s->iterations_prev = 0;
+                }
+            }
             return s->status;
         }
         /* the dual method from scratch */

@@ -19,7 +19,9 @@
  * A QP without general rows (nr = 0, bounds only) is solved by the primal active-set method of
  * kbox.h instead (use_box; fewer iterations, and a cheaper warm start, on MPC sequences whose
  * bounds bind: benchmarks/bench_kbox.py); this dual method takes over from the previous active set
- * cleared whenever kbox fails (its iteration limit, a numerical failure).
+ * cleared whenever kbox fails (its iteration limit, a numerical failure), and for KQP_BOX_PAUSE
+ * solves when kbox's work exceeded twice an estimate of this method's three times in a row (a
+ * plan whose free set changes at every stage, so that kbox refactors at every solve).
  *
  * No allocation: the caller gives one block of KQP_MEM_REALS(nv, nr) reals and
  * KQP_MEM_INTS(nv, nr) ints.
@@ -36,6 +38,9 @@
 #define KQP_INFEASIBLE (-1)
 #define KQP_ITER_LIMIT (-4)
 #define KQP_NOT_FINITE (-8)
+
+/* solves handed to the dual method when kbox was dearer than it three times in a row (default of box_pause) */
+#define KQP_BOX_PAUSE 50
 
 #define KQP_MEM_REALS(nv, nr) \
     (3 * (size_t)(nv) * (nv) + 6 * (size_t)(nv) + 2 * ((size_t)(nv) + (nr)) + ((nr) == 0 ? KBOX_MEM_REALS(nv) : 0))
@@ -66,6 +71,8 @@ typedef struct {
     /* outcome of the last solve; method: 1 kbox, 2 this dual method */
     int status, iterations, iterations_prev, method;
     int use_box; /* 1 (the default when nr = 0): kbox first */
+    int box_pause;        /* solves handed to the dual method when kbox was dearer (KQP_BOX_PAUSE; 0: never) */
+    int box_bad, box_off; /* kbox solves in a row dearer than the dual method's estimate; solves left to it */
     kbox_t box;
 } kqp_t;
 

@@ -48,6 +48,7 @@ int kmpc_init(kmpc_t *c)
         c->qp[q].stage_rows = KMPC_HOR > 1 ? KMPC_NR / (KMPC_HOR - 1) : 0;
         c->qp[q].shift_after = KMPC_SHIFT_AFTER;
         c->qp[q].use_box = c->qp[q].use_box && KMPC_QP_BOX; /* (bounds only: kbox first) */
+        c->qp[q].box_pause = KMPC_QP_BOX_PAUSE;
     }
     return KMPC_OK;
 }
