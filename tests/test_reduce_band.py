@@ -32,14 +32,23 @@ def test_band_gramians_match_their_integral_and_the_lyapunov_solution_at_nyquist
     rng = np.random.default_rng(11)
     A = stable_matrix(rng, 6, 0.9)
     A[:, 0] = 0.0  # a zero eigenvalue, as the input slots of a delay model have
+    A *= 0.9 / np.abs(np.linalg.eigvals(A)).max()
     B, C = rng.normal(size=(6, 2)), rng.normal(size=(3, 6))
     for omega in (0.05, 0.4, 2.0):
         got, ref = band_gramians(A, B, C, omega), _quadrature_gramians(A, B, C, omega)
         for g, r in zip(got, ref):
             np.testing.assert_allclose(g, r, atol=1e-10 * np.abs(r).max())
+    # weight w outside the band: the integral of the whole circle with weight 1 inside, w outside
+    w, omega = 0.2, 0.4
+    inside, outside = _quadrature_gramians(A, B, C, omega), [
+        a - b for a, b in zip(_quadrature_gramians(A, B, C, np.pi), _quadrature_gramians(A, B, C, omega))]
+    for g, a, b in zip(band_gramians(A, B, C, omega, w), inside, outside):
+        np.testing.assert_allclose(g, (1 - w) * a + w * (a + b), atol=1e-9 * np.abs(a + b).max())
+        np.testing.assert_allclose(g, a + w * b, atol=1e-9 * np.abs(a + b).max())
     full = band_gramians(A, B, C, None)
-    for g, r in zip(band_gramians(A, B, C, np.pi - 1e-12), full):
+    for g, r, q in zip(band_gramians(A, B, C, np.pi - 1e-12), full, _quadrature_gramians(A, B, C, np.pi)):
         np.testing.assert_allclose(g, r, atol=1e-9 * np.abs(r).max())
+        np.testing.assert_allclose(q, r, atol=1e-9 * np.abs(r).max())  # Parseval: the Lyapunov Gramians
 
 
 def test_band_limited_reduces_to_the_true_order_and_keeps_every_state():
@@ -96,3 +105,17 @@ def test_band_hz_arguments_are_checked():
             reduce(full, 2, method="balanced", band_hz=bad)
     with pytest.raises(KoopmpcError, match="band_hz"):
         reduce(full, 2, method="modes", by="magnitude", band_hz=1.0)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(KoopmpcError, match="out_of_band_weight"):
+            reduce(full, 2, method="balanced", band_hz=1.0, out_of_band_weight=bad)
+    with pytest.raises(KoopmpcError, match="needs band_hz"):
+        reduce(full, 2, method="balanced", out_of_band_weight=0.5)
+
+
+def test_out_of_band_weight_one_is_ordinary_balancing():
+    rng = np.random.default_rng(4)
+    full = KoopmanModel(stable_matrix(rng, 6, 0.9), rng.normal(size=(6, 2)), rng.normal(size=(3, 6)), DT)
+    ordinary = reduce(full, 3, method="balanced")
+    weighted = reduce(full, 3, method="balanced", band_hz=0.5, out_of_band_weight=1.0)
+    for f in (0.0, 0.3, 2.0):
+        np.testing.assert_allclose(_tf(weighted, f), _tf(ordinary, f), atol=1e-9 * abs(_tf(ordinary, f)).max())

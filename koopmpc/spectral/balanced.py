@@ -30,7 +30,10 @@ the band ``|theta| <= Omega = 2 pi band_hz dt``,
 ``L = -(1/pi) Im log(I - e^{j Omega} A)``
 
 (from ``B B^T = W_c - A W_c A^T`` and ``(1/2pi) int (e^{j theta} I - A)^{-1} A d theta = L``); at
-the Nyquist frequency ``L = 0`` and the ordinary Gramians come back. The reduced model then
+the Nyquist frequency ``L = 0`` and the ordinary Gramians come back. A weight ``w`` of the
+frequencies outside the band (``out_of_band_weight``) balances ``(1 - w) W(Omega) + w W`` (a
+frequency weighting of 1 inside the band and ``w`` outside; ``w = 1``: ordinary balancing). The
+reduced model then
 matches the full one inside the band (the arm's closed loop: 0-1 Hz) at the price of the
 frequencies above it; the ``H_inf`` bound of ordinary balanced truncation does not hold.
 """
@@ -82,8 +85,8 @@ def marginal_split(A: np.ndarray, margin: float = MARGINAL_MARGIN) -> tuple[np.n
     return T[:k, :k], T[k:, k:], Q1, Q2 + Q1 @ X, Q1.T - X @ Q2.T
 
 
-def band_gramians(A: np.ndarray, B: np.ndarray, C: np.ndarray, omega: float | None = None) -> tuple[
-        np.ndarray, np.ndarray]:
+def band_gramians(A: np.ndarray, B: np.ndarray, C: np.ndarray, omega: float | None = None,
+                  out_of_band_weight: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Controllability and observability Gramians of a stable ``(A, B, C)``, over ``|theta| <= omega`` if given.
 
     Parameters
@@ -95,6 +98,9 @@ def band_gramians(A: np.ndarray, B: np.ndarray, C: np.ndarray, omega: float | No
     omega : float, optional
         Band edge in radians per sample, ``0 < omega <= pi`` (``2 pi f dt`` for ``f`` in Hz);
         None: the whole circle (the ordinary Gramians).
+    out_of_band_weight : float
+        ``w`` in ``[0, 1]``: the Gramians ``(1 - w) W(omega) + w W`` (the frequencies outside
+        the band weighted by ``w``).
 
     Returns
     -------
@@ -110,13 +116,15 @@ def band_gramians(A: np.ndarray, B: np.ndarray, C: np.ndarray, omega: float | No
         warnings.simplefilter("ignore", RuntimeWarning)  # logm's own accuracy estimate
         log = scipy.linalg.logm(np.eye(n) - np.exp(1j * omega) * A)
     L = -np.imag(log) / np.pi
-    Wc_b = omega / np.pi * Wc + L @ Wc + Wc @ L.T
-    Wo_b = omega / np.pi * Wo + L.T @ Wo + Wo @ L
+    w = float(out_of_band_weight)
+    Wc_b = (1.0 - w) * (omega / np.pi * Wc + L @ Wc + Wc @ L.T) + w * Wc
+    Wo_b = (1.0 - w) * (omega / np.pi * Wo + L.T @ Wo + Wo @ L) + w * Wo
     return 0.5 * (Wc_b + Wc_b.T), 0.5 * (Wo_b + Wo_b.T)
 
 
 def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: float = MARGINAL_MARGIN,
-                       band_hz: float | None = None) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+                       band_hz: float | None = None, out_of_band_weight: float = 0.0) -> tuple[
+        np.ndarray, np.ndarray, dict[str, Any]]:
     """Basis ``T (n, r)`` and projector ``P (r, n)`` (``P T = I``) of balanced truncation.
 
     Parameters
@@ -135,6 +143,9 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
     band_hz : float, optional
         Frequency-limited balancing over ``0 .. band_hz`` Hz (the module docstring),
         ``0 < band_hz <= 1 / (2 dt)``; None (default): ordinary balanced truncation.
+    out_of_band_weight : float
+        With ``band_hz``: the weight ``w`` in ``[0, 1]`` of the frequencies above the band
+        (0, the default: frequency-limited Gramians; 1: the ordinary ones).
 
     Returns
     -------
@@ -154,6 +165,11 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
             raise KoopmpcError(f"band_hz must be in (0, {nyquist:g}] Hz (the Nyquist frequency of dt = "
                                f"{float(model.dt):g} s), got {band_hz}")
         omega = 2.0 * np.pi * float(band_hz) * float(model.dt)
+    w = float(out_of_band_weight)
+    if not 0.0 <= w <= 1.0:
+        raise KoopmpcError(f"out_of_band_weight must be in [0, 1], got {out_of_band_weight}")
+    if w != 0.0 and band_hz is None:
+        raise KoopmpcError("out_of_band_weight needs band_hz (the band it weighs against)")
     T11, T22, basis_m, basis_s, proj_m = marginal_split(A, margin)
     k = T11.shape[0]
     if n_states < k:
@@ -167,7 +183,7 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
     if T22.shape[0] == 0 or r_s == 0:
         T_r, W_r, hsv = np.zeros((n - k, 0)), np.zeros((n - k, 0)), np.zeros(0)
     else:
-        Wc, Wo = band_gramians(T22, Bs, Cs, omega)
+        Wc, Wo = band_gramians(T22, Bs, Cs, omega, w)
         Lc, Lo = _psd_factor(Wc), _psd_factor(Wo)
         U, hsv, Vt = np.linalg.svd(Lo.T @ Lc)
         if r_s > int(np.sum(hsv > hsv[0] * 1e-14)):
@@ -178,6 +194,7 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
     info["hankel_singular_values"] = [float(s) for s in hsv[:50]]
     info["error_bound"] = None if omega is not None else float(2.0 * hsv[r_s:].sum()) if hsv.size else 0.0
     info["band_hz"] = None if band_hz is None else float(band_hz)
+    info["out_of_band_weight"] = w
     info["centred"] = False
     if data is not None and k > 0 and T22.shape[0] > 0:
         from koopmpc.data import Dataset

@@ -76,6 +76,7 @@ def reduce(
     steady_state: bool = False,
     lift: Literal["auto", "projection", "regression"] = "auto",
     band_hz: float | None = None,
+    out_of_band_weight: float = 0.0,
 ) -> KoopmanModel:
     """Reduce a Koopman model to ``n_modes`` states: its most important modes (paper) or its data's POD.
 
@@ -131,6 +132,9 @@ def reduce(
         (frequency-limited balanced truncation, :mod:`koopmpc.spectral.balanced`) instead of
         all frequencies; None (default): ordinary balanced truncation. See docs/reduction.md
         for what it changes on the simulated arm.
+    out_of_band_weight : float
+        With ``band_hz``: the weight in ``[0, 1]`` of the frequencies above the band (0: the
+        band alone; 1: ordinary balancing).
 
     Returns
     -------
@@ -181,11 +185,11 @@ def reduce(
         raise KoopmpcError(f"method must be one of {', '.join(map(repr, METHODS))}, got {method!r}")
     if lift not in ("auto", "projection", "regression"):
         raise KoopmpcError(f"lift must be 'auto', 'projection' or 'regression', got {lift!r}")
-    if band_hz is not None and method != "balanced":
-        raise KoopmpcError(f"band_hz applies to method='balanced' only, got method={method!r}")
+    if (band_hz is not None or out_of_band_weight) and method != "balanced":
+        raise KoopmpcError(f"band_hz and out_of_band_weight apply to method='balanced' only, got method={method!r}")
     if method in ("pod", "balanced"):
         return _reduce_projection(model, n_modes, data, method, steady_state=bool(steady_state), lift=lift,
-                                  band_hz=band_hz)
+                                  band_hz=band_hz, out_of_band_weight=out_of_band_weight)
     if steady_state:
         raise KoopmpcError("steady_state=True applies to method='pod' only")
     if by not in ("power", "magnitude", "frequency"):
@@ -310,7 +314,8 @@ def _eigen_pairs(A: np.ndarray) -> list[list[float]]:
 
 
 def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, steady_state: bool,
-                       lift: str = "auto", band_hz: float | None = None) -> KoopmanModel:
+                       lift: str = "auto", band_hz: float | None = None,
+                       out_of_band_weight: float = 0.0) -> KoopmanModel:
     """``method="pod"`` and ``method="balanced"`` of :func:`reduce`: ``A_r = P A T`` for a basis ``T``."""
     from koopmpc.spectral.balanced import balanced_reduction
     from koopmpc.spectral.pod import pod_reduction
@@ -322,7 +327,8 @@ def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, s
     else:
         if steady_state:
             raise KoopmpcError("steady_state=True applies to method='pod' only")
-        T, P, info = balanced_reduction(model, r, data if isinstance(data, Dataset) else None, band_hz=band_hz)
+        T, P, info = balanced_reduction(model, r, data if isinstance(data, Dataset) else None, band_hz=band_hz,
+                                        out_of_band_weight=out_of_band_weight)
     A_r = P @ model.A @ T
     if band_hz is not None:
         from koopmpc.spectral.balanced import MARGINAL_MARGIN
