@@ -46,7 +46,10 @@ from typing import Any
 import numpy as np
 import scipy.linalg
 
+from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
+from koopmpc.observables import constant_feature
+from koopmpc.spectral.pod import lifted_gram
 
 #: Modes with ``|lambda| >= 1 - MARGINAL_MARGIN`` are kept exactly, not balanced.
 MARGINAL_MARGIN = 1e-3
@@ -197,9 +200,6 @@ def balanced_reduction(model: Any, n_states: int, data: Any = None, *, margin: f
     info["out_of_band_weight"] = w
     info["centred"] = False
     if data is not None and k > 0 and T22.shape[0] > 0:
-        from koopmpc.data import Dataset
-        from koopmpc.spectral.pod import lifted_gram
-
         if isinstance(data, Dataset):
             _, total, count = lifted_gram(model, data)
             u_mean = data.u[np.isfinite(data.u).all(axis=1)].mean(axis=0)
@@ -250,8 +250,6 @@ def regression_lift(model: Any, A_r: np.ndarray, B_r: np.ndarray, C_r: np.ndarra
     ndarray, shape (r, n)
     """
     import scipy.sparse.linalg as spla
-
-    from koopmpc.observables import constant_feature
 
     obs = model.observables
     n, r = model.n_lift, A_r.shape[0]

@@ -43,6 +43,8 @@ from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError, NumericalWarning
 from koopmpc.model import KoopmanModel
 from koopmpc.observables import Projected
+from koopmpc.spectral.balanced import MARGINAL_MARGIN, balanced_reduction, regression_lift
+from koopmpc.spectral.pod import pod_reduction
 from koopmpc.spectral.spectrum import BIORTHOGONALITY_TOL, ILL_CONDITIONED, Ranking, Spectrum
 from koopmpc.spectral.spectrum import spectrum as compute_spectrum
 
@@ -317,9 +319,6 @@ def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, s
                        lift: str = "auto", band_hz: float | None = None,
                        out_of_band_weight: float = 0.0) -> KoopmanModel:
     """``method="pod"`` and ``method="balanced"`` of :func:`reduce`: ``A_r = P A T`` for a basis ``T``."""
-    from koopmpc.spectral.balanced import balanced_reduction
-    from koopmpc.spectral.pod import pod_reduction
-
     if method == "pod":
         if data is None:
             raise KoopmpcError("method='pod' needs data (the training Dataset, or its lifted states) for the POD basis")
@@ -331,8 +330,6 @@ def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, s
                                         out_of_band_weight=out_of_band_weight)
     A_r = P @ model.A @ T
     if band_hz is not None:
-        from koopmpc.spectral.balanced import MARGINAL_MARGIN
-
         n_outer = int(np.sum(np.abs(np.linalg.eigvals(A_r)) >= 1.0 - MARGINAL_MARGIN))
         if n_outer > info["n_marginal"]:
             warnings.warn(f"frequency-limited balancing (band_hz = {band_hz:g}) left {n_outer - info['n_marginal']} "
@@ -343,8 +340,6 @@ def _reduce_projection(model: KoopmanModel, r: int, data: Any, method: str, *, s
     if lift == "regression" and (method != "balanced" or not isinstance(data, Dataset) or model.observables is None):
         raise KoopmpcError("lift='regression' needs method='balanced', a model with observables and a training Dataset")
     if method == "balanced" and lift != "projection" and isinstance(data, Dataset) and model.observables is not None:
-        from koopmpc.spectral.balanced import regression_lift
-
         L = regression_lift(model, A_r, reduced.B, reduced.C, data, P)
         reduced = KoopmanModel(A_r, reduced.B, reduced.C, model.dt, observables=Projected(model.observables, L))
         info["lift"] = "regression"
