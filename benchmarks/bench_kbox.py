@@ -9,13 +9,17 @@ commands: 90 variables with bounds [0.3, 0.85] and no general rows. Each sequenc
 the C solver (``koopmpc/control/csrc/kqp.c`` built with the library's portable flags, the replay
 loop ``benchmarks/kqp_replay.c`` timing every solve with ``CLOCK_MONOTONIC``) with ``use_box`` off
 (the dual method, its shifted warm start after more than 8 iterations, as in the C library) and on
-(kbox, its warm start always shifted one stage; the dual method takes over when it fails), the two
+(kbox, its warm start shifted one stage; the dual method takes over when it fails and pauses it
+for 50 solves after three dear ones, as in the C library), the two
 interleaved over ``repeats`` passes; a solve's time is its minimum over the passes (the machine is
 shared), and the rows give the median, mean and 95th percentile of those over the sequence
 (without its first, cold solve). ``max_dx_daqp`` is the largest difference from DAQP run with
-``primal_tol=1e-12`` (relative to max(1, |x|)); ``kkt`` the largest KKT residual of the solutions
-(stationarity on the free variables, multiplier signs, in units of ``H x``); ``fallbacks`` the
-solves kbox handed to the dual method. Results: ``docs/benchmarks.md`` (export section).
+``primal_tol=1e-12`` (relative to max(1, |x|)); ``max_bound_violation`` the largest (kbox's
+solutions lie within their bounds exactly, the dual method's within its tolerance 1e-11); ``kkt``
+the largest KKT residual of the solutions (stationarity on the free variables, multiplier signs,
+in units of ``H x``); ``fallbacks`` the
+solves the dual method did with kbox on (its failures and pauses). Results: ``docs/benchmarks.md``
+(export section).
 
 Run: ``PYTHONPATH=. python benchmarks/bench_kbox.py [--quick]`` (or ``python -m benchmarks --only kbox``).
 """
@@ -34,7 +38,7 @@ from benchmarks.bench_export import HORIZON, arm_cases, closed_loop, stress_case
 from koopmpc.control import InputMap
 from koopmpc.errors import NumericalWarning
 
-METHODS = {0: "kqp dual active-set", 1: "kbox primal active-set (box only)"}
+METHODS = {0: "kqp, dual method only (use_box = 0)", 1: "kqp, kbox first (the default)"}
 
 
 def _library():
@@ -131,7 +135,7 @@ def run(quick: bool = False) -> list[dict]:
                     "iterations_median": float(np.median(r["iterations"])),
                     "iterations_max": int(r["iterations"].max()), "failures": int(np.sum(r["status"] != 1)),
                     "fallbacks": int(np.sum(r["method"] == 2)) if use_box else 0,
-                    "in_bounds": bool(np.all((x >= LB) & (x <= UB))),
+                    "max_bound_violation": float(max(np.max(LB - x), np.max(x - UB), 0.0)),
                     "max_dx_daqp": float(np.max(np.abs(x - ref)) / max(1.0, float(np.abs(ref).max()))),
                     "kkt": max(_kkt(H, q, xi, lo, hi) for q, xi, lo, hi in zip(Q, x, LB, UB, strict=True)),
                 })  # fmt: skip
@@ -144,12 +148,12 @@ def run(quick: bool = False) -> list[dict]:
 
 def _table(rows: list[dict]) -> str:
     lines = ["| case | method | median us | mean us | p95 us | ratio (median / mean) | iterations mean / median / max "
-             "| fallbacks | max dx vs DAQP | KKT |", "|" + "---|" * 10]
+             "| dual-method solves | max dx vs DAQP | bound violation | KKT |", "|" + "---|" * 11]
     for r in rows:
         lines.append(f"| {r['case']} | {r['method']} | {r['median_us']:.2f} | {r['mean_us']:.2f} | {r['p95_us']:.2f} | "
                      f"{r['ratio_median']:.2f} / {r['ratio_mean']:.2f} | {r['iterations_mean']:.2f} / "
                      f"{r['iterations_median']:.0f} / {r['iterations_max']} | {r['fallbacks']} | "
-                     f"{r['max_dx_daqp']:.1e} | {r['kkt']:.1e} |")
+                     f"{r['max_dx_daqp']:.1e} | {r['max_bound_violation']:.0e} | {r['kkt']:.1e} |")
     return "\n".join(lines)
 
 
