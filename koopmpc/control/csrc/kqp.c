@@ -424,7 +424,8 @@ int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp
         if (--s->box_off == 0) kbox_cold(&s->box);
     } else if (s->use_box && s->nr == 0) {
         s->method = 1;
-        s->box.max_iter = s->max_iter;
+        /* (a cap of its own: a cycling primal method hands over to this one early; kbox needs a few) */
+        s->box.max_iter = s->max_iter < 2 * nv + 10 ? s->max_iter : 2 * nv + 10;
         s->box.stage_vars = s->stage_vars;
         if (kbox_solve_unc(&s->box, x_unc, lb, ub) == KBOX_SOLVED) {
             memcpy(x, s->box.x, sizeof(kqp_real) * nv);

@@ -19,7 +19,8 @@
  * A QP without general rows (nr = 0, bounds only) is solved by the primal active-set method of
  * kbox.h instead (use_box; fewer iterations, and a cheaper warm start, on MPC sequences whose
  * bounds bind: benchmarks/bench_kbox.py); this dual method takes over from the previous active set
- * cleared whenever kbox fails (its iteration limit, a numerical failure), and for KQP_BOX_PAUSE
+ * cleared whenever kbox fails (its iteration limit, min(max_iter, 2 nv + 10), or a numerical
+ * failure), and for KQP_BOX_PAUSE
  * solves when kbox's work exceeded twice an estimate of this method's three times in a row (a
  * plan whose free set changes at every stage, so that kbox refactors at every solve).
  *
