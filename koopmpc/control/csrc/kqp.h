@@ -20,9 +20,9 @@
  * kbox.h instead (use_box; fewer iterations, and a cheaper warm start, on MPC sequences whose
  * bounds bind: benchmarks/bench_kbox.py); this dual method takes over from the previous active set
  * cleared whenever kbox fails (its iteration limit, min(max_iter, 2 nv + 10), or a numerical
- * failure), and for KQP_BOX_PAUSE
- * solves when kbox's work exceeded twice an estimate of this method's three times in a row (a
- * plan whose free set changes at every stage, so that kbox refactors at every solve).
+ * failure), and for the next box_pause solves (KQP_BOX_PAUSE) when kbox's work exceeded twice an
+ * estimate of this method's three times in a row (a plan whose free set changes at every stage,
+ * so that kbox refactors at every solve).
  *
  * No allocation: the caller gives one block of KQP_MEM_REALS(nv, nr) reals and
  * KQP_MEM_INTS(nv, nr) ints.
