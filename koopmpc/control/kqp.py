@@ -6,9 +6,10 @@ between solves. A QP with bounds only (no general rows: the condensed MPC withou
 first to ``csrc/kbox.c``, a primal active-set method on a Cholesky factor of the free variables'
 Hessian that is updated, not refactored, as variables are fixed or freed, warm-started from the
 last solution's active set shifted one stage (with ``stage_vars``); the dual method takes over if
-it fails. On the arm's MPC sequences whose bounds bind it needs 1.4-1.6 iterations per solve
-instead of 6-7, about 0.7x the dual method's time (``benchmarks/bench_kbox.py``,
-``docs/benchmarks.md``). Both are exact active-set methods, and both are inside the C library of
+it fails, and for a while when it was dearer than the dual method three solves in a row. On the
+arm's MPC sequences whose bounds bind it needs 2.3-2.6 iterations per solve instead of 6.0-6.8,
+0.65x the dual method's instructions (``benchmarks/bench_kbox.py``, ``docs/benchmarks.md``).
+Both are exact active-set methods, and both are inside the C library of
 :func:`koopmpc.export.export_c`, so a Python controller with ``solver="kqp"`` runs the same
 arithmetic. It is compiled once with the system C compiler (cached per source version) and called
 through ctypes.
