@@ -86,26 +86,48 @@ static int factor(kbox_t *s)
         kqp_real *lc = L + (size_t)j * nv;
         for (i = j; i < f; ++i) lc[i] = hc[s->freel[i]];
     }
-    for (k = 0; k < f; ++k) {
-        kqp_real *restrict lk = L + (size_t)k * nv, d = lk[k];
-        if (!(d > 0)) return 0;
-        d = KBOX_SQRT(d);
-        lk[k] = d;
-        d = 1 / d;
-        for (i = k + 1; i < f; ++i) lk[i] *= d;
-        for (j = k + 1; j < f; ++j) {
-            kqp_real *restrict lj = L + (size_t)j * nv, a = lk[j];
+    for (j = 0; j < f; ++j) { /* left-looking: column j less the finished columns, four per pass */
+        kqp_real *restrict lj = L + (size_t)j * nv, d;
+        for (k = 0; k + 4 <= j; k += 4) {
+            const kqp_real *restrict l0 = L + (size_t)k * nv, *restrict l1 = l0 + nv, *restrict l2 = l1 + nv,
+                           *restrict l3 = l2 + nv;
+            kqp_real a0 = l0[j], a1 = l1[j], a2 = l2[j], a3 = l3[j];
+            for (i = j; i < f; ++i) lj[i] -= (a0 * l0[i] + a1 * l1[i]) + (a2 * l2[i] + a3 * l3[i]);
+        }
+        for (; k < j; ++k) {
+            const kqp_real *restrict lk = L + (size_t)k * nv;
+            kqp_real a = lk[j];
             for (i = j; i < f; ++i) lj[i] -= a * lk[i];
         }
+        d = lj[j];
+        if (!(d > 0)) return 0;
+        d = KBOX_SQRT(d);
+        lj[j] = d;
+        d = 1 / d;
+        for (i = j + 1; i < f; ++i) lj[i] *= d;
     }
     return 1;
 }
 
-/* w = L^-1 w (first nf entries), column by column */
+/* w = L^-1 w (first nf entries): four columns at a time, the entries below them updated in one pass
+ * (w loaded and stored once per four columns) */
 static void lower_solve(const kbox_t *s, kqp_real *restrict w)
 {
-    int nv = s->nv, f = s->nf, i, k;
-    for (k = 0; k < f; ++k) {
+    int nv = s->nv, f = s->nf, i, k = 0;
+    for (; k + 4 <= f; k += 4) {
+        const kqp_real *restrict l0 = s->L + (size_t)k * nv, *restrict l1 = l0 + nv, *restrict l2 = l1 + nv,
+                       *restrict l3 = l2 + nv;
+        kqp_real w0 = w[k] / l0[k], w1, w2, w3;
+        w1 = (w[k + 1] - l0[k + 1] * w0) / l1[k + 1];
+        w2 = (w[k + 2] - l0[k + 2] * w0 - l1[k + 2] * w1) / l2[k + 2];
+        w3 = (w[k + 3] - l0[k + 3] * w0 - l1[k + 3] * w1 - l2[k + 3] * w2) / l3[k + 3];
+        w[k] = w0;
+        w[k + 1] = w1;
+        w[k + 2] = w2;
+        w[k + 3] = w3;
+        for (i = k + 4; i < f; ++i) w[i] -= (l0[i] * w0 + l1[i] * w1) + (l2[i] * w2 + l3[i] * w3);
+    }
+    for (; k < f; ++k) {
         const kqp_real *restrict lk = s->L + (size_t)k * nv;
         kqp_real wk = w[k] / lk[k];
         w[k] = wk;
@@ -225,31 +247,54 @@ static int refresh_factor(kbox_t *s)
     return factor(s);
 }
 
-/* multipliers of the fixed variables, g_j = c_j + H_jF (x - x_unc)_F (sign: made >= 0 when right);
- * lists the wrong-signed ones (beyond dual_tol) in s->list, the worst first; returns their number */
+/* multipliers of the fixed variables, g_j = c_j + H_jF (x - x_unc)_F (sign: made >= 0 when right),
+ * four fixed variables per pass over (x - x_unc)_F; lists the wrong-signed ones (beyond dual_tol) in
+ * s->list, the worst first; returns their number */
 static int wrong_multipliers(kbox_t *s)
 {
-    int nv = s->nv, i, j, n = 0, jw = -1;
-    kqp_real *restrict xd = s->xd, worst = s->dual_tol;
+    int nv = s->nv, i, j, k, na = 0, n = 0, jw = -1;
+    kqp_real *restrict xd = s->xd, worst = s->dual_tol, g[4];
     const int *st = s->state;
-    for (i = 0; i < nv; ++i) xd[i] = st[i] ? 0 : s->x[i] - s->xunc[i];
     s->work += (long)s->nv * (s->nv - s->nf);
-    for (j = 0; j < nv; ++j) {
-        const kqp_real *restrict hj = s->H + (size_t)j * nv;
-        kqp_real g, t0 = 0, t1 = 0, t2 = 0, t3 = 0;
-        if (!st[j]) continue;
-        for (i = 0; i + 4 <= nv; i += 4) {
-            t0 += hj[i] * xd[i];
-            t1 += hj[i + 1] * xd[i + 1];
-            t2 += hj[i + 2] * xd[i + 2];
-            t3 += hj[i + 3] * xd[i + 3];
+    for (i = 0; i < nv; ++i) {
+        xd[i] = st[i] ? 0 : s->x[i] - s->xunc[i];
+        if (st[i]) s->list[na++] = i;
+    }
+    for (k = 0; k < na; k += 4) {
+        int nb = na - k < 4 ? na - k : 4, b;
+        const int *jj = s->list + k;
+        if (nb == 4) {
+            const kqp_real *restrict h0 = s->H + (size_t)jj[0] * nv, *restrict h1 = s->H + (size_t)jj[1] * nv,
+                           *restrict h2 = s->H + (size_t)jj[2] * nv, *restrict h3 = s->H + (size_t)jj[3] * nv;
+            kqp_real t0 = 0, t1 = 0, t2 = 0, t3 = 0;
+            for (i = 0; i < nv; ++i) {
+                kqp_real d = xd[i];
+                t0 += h0[i] * d;
+                t1 += h1[i] * d;
+                t2 += h2[i] * d;
+                t3 += h3[i] * d;
+            }
+            g[0] = t0;
+            g[1] = t1;
+            g[2] = t2;
+            g[3] = t3;
+        } else {
+            for (b = 0; b < nb; ++b) {
+                const kqp_real *restrict h = s->H + (size_t)jj[b] * nv;
+                kqp_real t = 0;
+                for (i = 0; i < nv; ++i) t += h[i] * xd[i];
+                g[b] = t;
+            }
         }
-        for (; i < nv; ++i) t0 += hj[i] * xd[i];
-        g = s->c[j] + ((t0 + t1) + (t2 + t3));
-        if (st[j] == 2) g = -g; /* at an upper bound the multiplier is -g */
-        if (g < -s->dual_tol) {
-            s->list[n++] = j;
-            if (-g > worst) worst = -g, jw = n - 1;
+        for (b = 0; b < nb; ++b) {
+            kqp_real gj;
+            j = jj[b];
+            gj = s->c[j] + g[b];
+            if (st[j] == 2) gj = -gj; /* at an upper bound the multiplier is -g */
+            if (gj < -s->dual_tol) {
+                if (-gj > worst) worst = -gj, jw = n;
+                s->list[n++] = j; /* (n <= k + b: overwrites only entries already read) */
+            }
         }
     }
     if (jw > 0) { /* the worst first */
