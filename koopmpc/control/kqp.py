@@ -8,7 +8,7 @@ Hessian that is updated, not refactored, as variables are fixed or freed, warm-s
 last solution's active set shifted one stage (with ``stage_vars``); the dual method takes over if
 it fails, and for a while when it was dearer than the dual method three solves in a row. On the
 arm's MPC sequences whose bounds bind it needs 2.3-2.6 iterations per solve instead of 6.0-6.8,
-0.65x the dual method's instructions (``benchmarks/bench_kbox.py``, ``docs/benchmarks.md``).
+0.54-0.57x the dual method's instructions (``benchmarks/bench_kbox.py``, ``docs/benchmarks.md``).
 Both are exact active-set methods, and both are inside the C library of
 :func:`koopmpc.export.export_c`, so a Python controller with ``solver="kqp"`` runs the same
 arithmetic. It is compiled once with the system C compiler (cached per source version) and called
