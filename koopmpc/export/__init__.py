@@ -15,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from koopmpc.export._build import DEFAULT_CFLAGS, NATIVE_CFLAGS, CompilerNotFoundError, find_compiler
+from koopmpc.export.binding import CController
+from koopmpc.export.generate import write_library
 from koopmpc.files import write_text_atomic
 
 __all__ = ["DEFAULT_CFLAGS", "NATIVE_CFLAGS", "CompilerNotFoundError", "export_c", "find_compiler", "load_c"]
@@ -49,8 +51,6 @@ def export_c(controller: Any, out_dir: str | Path, *, preview: bool = False) -> 
         For a configuration the library does not implement (time-varying filter, soft output
         bounds, the sparse formulation, other observables).
     """
-    from koopmpc.export.generate import write_library
-
     out, desc = write_library(controller, out_dir, preview=preview)
     model, im = controller.model, controller.input_map
     meta = {
@@ -88,7 +88,5 @@ def load_c(out_dir: str | Path, *, float_build: bool = False, cflags: tuple[str,
     CompilerNotFoundError
         When no C compiler is found (``$CC``, ``cc``, ``gcc``, ``clang``).
     """
-    from koopmpc.export.binding import CController
-
     find_compiler()
     return CController(out_dir, float_build=float_build, cflags=DEFAULT_CFLAGS if cflags is None else tuple(cflags))
