@@ -345,7 +345,8 @@ def _claims(by_key: Mapping[str, Any], sizes: Sequence[int], ctx: StudyContext) 
     if "full" in cl:
         cost = {k: r.get("step_us") for k, r in by_key.items() if r.get("step_us")}
         out.append(
-            "- *Beyond the paper, closed loop with the full model's filter and MPC settings:* steady-state "
+            "- *Beyond the paper, closed loop with the controller's defaults (one rule for every model: the paper's "
+            "mode truncations fail its model check and run as internal models, section 6):* steady-state "
             + ", ".join(f"{k}: {_fmt(v, 2)} mm" for k, v in cl.items())
             + (("; cost per sample " + ", ".join(f"{k}: {_fmt(v, 3)} us" for k, v in cost.items())) if cost else "")
             + ".")
