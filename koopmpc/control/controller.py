@@ -245,7 +245,6 @@ class KoopmanController:
         play_deadband: float = 0.0,
         **mpc_options: Any,
     ) -> None:
-
         if not isinstance(input_map, InputMap):
             raise KoopmpcError(f"input_map must be an InputMap, got {type(input_map).__name__}")
         if getattr(model, "observables", None) is None:
