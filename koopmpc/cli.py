@@ -19,7 +19,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from koopmpc.cli_bench import add_bench_arguments, run_bench
+from koopmpc.data import Dataset
+from koopmpc.datasets import paper_dataset
 from koopmpc.errors import KoopmpcError
+from koopmpc.export.cli import run_export_command
+from koopmpc.files import OutputFolder, write_json_atomic
+from koopmpc.fit import fit_hdmd
+from koopmpc.model import KoopmanModel
+from koopmpc.observables import Delays, Identity, Monomials, Polynomial
+from koopmpc.spectral import reduce, spectrum
 
 
 class _Parser(argparse.ArgumentParser):
@@ -69,7 +78,6 @@ def _add_common(p: argparse.ArgumentParser, *, out_default: str = "results") -> 
 
 
 def _observables_from_args(args: argparse.Namespace):
-    from koopmpc.observables import Delays, Identity, Monomials, Polynomial
 
     kind = args.observables
     if kind == "delays":
@@ -82,7 +90,6 @@ def _observables_from_args(args: argparse.Namespace):
 
 
 def _load_data(path: Path):
-    from koopmpc.data import Dataset
 
     if not path.exists():
         raise KoopmpcError(f"data file {str(path)!r} does not exist")
@@ -92,7 +99,6 @@ def _load_data(path: Path):
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from koopmpc.datasets import paper_dataset
 
     path = args.outputs.claim(f"arm_data.{args.format}")
     data = paper_dataset(
@@ -107,7 +113,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_fit(args: argparse.Namespace) -> int:
-    from koopmpc.fit import fit_hdmd
 
     if args.select:
         from koopmpc.experiments.selection_study import run_select_command
@@ -125,10 +130,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from koopmpc.files import write_json_atomic
-    from koopmpc.model import KoopmanModel
     from koopmpc.plotting.spectral import plot_eigenvalues
-    from koopmpc.spectral import reduce, spectrum
 
     args.outputs.check_all(["eigenvalues.png", "analysis.json"])
     model = KoopmanModel.load(args.model)
@@ -154,7 +156,7 @@ def cmd_control(args: argparse.Namespace) -> int:
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
-    from koopmpc.reproduce import ReproduceConfig, run_reproduction
+    from koopmpc.reproduce import ReproduceConfig, export_report, run_reproduction  # needs the sim extra
 
     args.outputs.require_empty()  # a run writes dozens of figures and tables: a new folder per run
     args.outputs.check_all(["report.md", "summary.json"])
@@ -166,8 +168,6 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     summary = run_reproduction(config, args.out, executor=args.executor, scheduler=args.scheduler)
     print(f"wrote {args.out / 'report.md'} and {args.out / 'summary.json'} in {summary['runtime_s']:.0f} s")
     if args.export_docs is not None:
-        from koopmpc.reproduce import export_report
-
         command = "koopmpc reproduce" + (" --quick" if args.quick else "") + f" --seed {args.seed} --out {args.out}"
         command += (" --force" if args.force else "") + f" --export-docs {args.export_docs}"
         print(f"wrote {export_report(args.out, args.export_docs, command=command)}")
@@ -175,14 +175,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from koopmpc.export.cli import run_export_command
-
     return run_export_command(args)
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from koopmpc.cli_bench import run_bench
-
     return run_bench(args)
 
 
@@ -269,20 +265,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export, inputs=("model", "data"))
 
     p = sub.add_parser("bench", help="run the benchmark suite (solvers, fit, plant, filter)")
-    try:
-        from koopmpc.cli_bench import add_bench_arguments
-
-        add_bench_arguments(p)
-    except ImportError:  # pragma: no cover - benchmark CLI module missing
-        pass
+    add_bench_arguments(p)
     p.set_defaults(func=cmd_bench)
     return parser
 
 
 def _prepare_outputs(args: argparse.Namespace) -> None:
     """``args.outputs``: the checked ``--out`` folder (see :class:`koopmpc.files.OutputFolder`)."""
-    from koopmpc.files import OutputFolder
-
     if getattr(args, "out", None) is None or getattr(args, "list", False):
         return
     inputs: list[Any] = [getattr(args, name, None) for name in getattr(args, "inputs", ())]

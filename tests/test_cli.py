@@ -154,7 +154,7 @@ def test_os_and_memory_errors_midway_are_one_line(tmp_path, capsys, monkeypatch,
     def no_memory(*args, **kwargs):
         raise MemoryError("Unable to allocate 298. GiB for an array with shape (200000, 200000)")
 
-    monkeypatch.setattr("koopmpc.fit.fit_hdmd", no_memory)
+    monkeypatch.setattr("koopmpc.cli.fit_hdmd", no_memory)  # the fit the command calls
     assert main(["fit", str(data_file), "--out", str(tmp_path / "x")]) == 2
     assert "not enough memory (Unable to allocate 298. GiB" in _error_line(capsys, "fit")
 

@@ -6,7 +6,12 @@ import argparse
 
 import numpy as np
 
+from koopmpc.control import InputMap, KoopmanController
+from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
+from koopmpc.export import export_c, load_c
+from koopmpc.export.generate import OUTPUT_FILES
+from koopmpc.model import KoopmanModel
 
 __all__ = ["run_export_command"]
 
@@ -24,12 +29,6 @@ def _rest_output(data) -> np.ndarray:
 def run_export_command(args: argparse.Namespace) -> int:
     """Build the arm's :class:`~koopmpc.control.KoopmanController` for the model, export it and (unless
     ``--no-build``) compile it once with the system compiler; prints sizes and where it went."""
-    from koopmpc.control import InputMap, KoopmanController
-    from koopmpc.data import Dataset
-    from koopmpc.export import export_c, load_c
-    from koopmpc.export.generate import OUTPUT_FILES
-    from koopmpc.model import KoopmanModel
-
     args.outputs.check_all(OUTPUT_FILES)
     model = KoopmanModel.load(args.model)
     if not args.data.exists():
