@@ -22,6 +22,7 @@ import time
 from typing import Any, cast
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 
 from koopmpc.control._ccompile import cached_solver_library
@@ -79,8 +80,6 @@ def _library() -> Any:
 
 def inverse_cholesky(H: np.ndarray) -> np.ndarray:
     """``J0 = L^-T`` (upper triangular) of ``H = L L'``; raises :class:`KoopmpcError` if ``H`` is not definite."""
-    import scipy.linalg as sla
-
     try:
         L = np.linalg.cholesky(H)
     except np.linalg.LinAlgError as exc:

@@ -31,6 +31,7 @@ import scipy.linalg as sla
 
 from koopmpc.control.kqp import csr_rows, inverse_cholesky
 from koopmpc.errors import KoopmpcError
+from koopmpc.estimation.augmented import steady_state_gain
 from koopmpc.export._build import CSRC, TEMPLATES
 from koopmpc.files import write_bytes_atomic, write_text_atomic
 
@@ -158,8 +159,7 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
     f_contiguous = bool(f_cols.size) and bool(np.all(np.diff(f_cols) == 1))
 
     # the model's steady-state output for a held input (channels never seen at reset)
-    Xss, *_ = np.linalg.lstsq(np.eye(n) - A, B, rcond=None)
-    steady = C @ Xss
+    steady = steady_state_gain(A, B, C)
     rest = getattr(est, "rest_output", None)
     rest = np.full(p, np.nan) if rest is None else np.asarray(rest, float)
 
