@@ -107,8 +107,6 @@ class OpenLoopPoses:
     arm : callable
         Returns a fresh plant (an :class:`~koopmpc.plants.ArmSpec` in the reproduction).
     lqr : LQRSettings
-    plans : dict
-        pose -> model key -> commands ``(T, 3)`` sent to the arm (main variant).
     runs : dict
         pose -> model key -> :class:`~koopmpc.experiments.lqr_poses.PoseRun` (main variant).
     """
@@ -116,8 +114,12 @@ class OpenLoopPoses:
     poses: dict[str, TargetPose]
     arm: Callable[[], Plant]
     lqr: LQRSettings
-    plans: dict[str, dict[str, np.ndarray]]
     runs: dict[str, dict[str, PoseRun]]
+
+    @property
+    def plans(self) -> dict[str, dict[str, np.ndarray]]:
+        """pose -> model key -> commands ``(T, 3)`` sent to the arm (the runs' ``u``)."""
+        return {p: {k: r.u for k, r in per.items()} for p, per in self.runs.items()}
 
 
 @dataclass

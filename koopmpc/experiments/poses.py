@@ -264,7 +264,7 @@ def run_pose_study(ctx: StudyContext, *, arm: Callable[[], Plant] | None = None)
         lqr=LQRSettings(Q_per_mm2=DEFAULT_Q_PER_MM2, R_per_duty2=R0, seconds=seconds, clip="deploy",
                         law=VARIANTS["deploy"][0], target=VARIANTS["deploy"][1],
                         warmup_steps=history_length(ctx.models["full"]) - 1, u_rest=InputMap.valves().lower),
-        plans={p: {k: r.u for k, r in per.items()} for p, per in main.items()}, runs=main)
+        runs=main)
 
     def per_model(variant: str, name: str, attr: str, scale: float = 1.0) -> dict[str, Any]:
         return {k: (None if getattr(r, attr) is None else scale * getattr(r, attr))
