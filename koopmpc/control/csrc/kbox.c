@@ -247,54 +247,41 @@ static int refresh_factor(kbox_t *s)
     return factor(s);
 }
 
-/* multipliers of the fixed variables, g_j = c_j + H_jF (x - x_unc)_F (sign: made >= 0 when right),
- * four fixed variables per pass over (x - x_unc)_F; lists the wrong-signed ones (beyond dual_tol) in
- * s->list, the worst first; returns their number */
+/* multipliers of the fixed variables, g_j = c_j + H_jF (x - x_unc)_F (sign: made >= 0 when right):
+ * g = c + H_{:,F} (x - x_unc)_F by columns (H is symmetric; the column form vectorises, a row's dot
+ * product does not without reassociation); lists the wrong-signed ones (beyond dual_tol) in s->list,
+ * the worst first; returns their number */
 static int wrong_multipliers(kbox_t *s)
 {
-    int nv = s->nv, i, j, k, na = 0, n = 0, jw = -1;
-    kqp_real *restrict xd = s->xd, worst = s->dual_tol, g[4];
+    int nv = s->nv, i, j, k = 0, n = 0, nfree = 0, jw = -1;
+    kqp_real *restrict g = s->xd, worst = s->dual_tol;
+    const kqp_real *H = s->H, *x = s->x, *xu = s->xunc;
     const int *st = s->state;
-    s->work += (long)s->nv * (s->nv - s->nf);
+    int *fl = s->list;
+    s->work += (long)nv * s->nf;
     for (i = 0; i < nv; ++i) {
-        xd[i] = st[i] ? 0 : s->x[i] - s->xunc[i];
-        if (st[i]) s->list[na++] = i;
+        g[i] = s->c[i];
+        if (!st[i]) fl[nfree++] = i;
     }
-    for (k = 0; k < na; k += 4) {
-        int nb = na - k < 4 ? na - k : 4, b;
-        const int *jj = s->list + k;
-        if (nb == 4) {
-            const kqp_real *restrict h0 = s->H + (size_t)jj[0] * nv, *restrict h1 = s->H + (size_t)jj[1] * nv,
-                           *restrict h2 = s->H + (size_t)jj[2] * nv, *restrict h3 = s->H + (size_t)jj[3] * nv;
-            kqp_real t0 = 0, t1 = 0, t2 = 0, t3 = 0;
-            for (i = 0; i < nv; ++i) {
-                kqp_real d = xd[i];
-                t0 += h0[i] * d;
-                t1 += h1[i] * d;
-                t2 += h2[i] * d;
-                t3 += h3[i] * d;
-            }
-            g[0] = t0;
-            g[1] = t1;
-            g[2] = t2;
-            g[3] = t3;
-        } else {
-            for (b = 0; b < nb; ++b) {
-                const kqp_real *restrict h = s->H + (size_t)jj[b] * nv;
-                kqp_real t = 0;
-                for (i = 0; i < nv; ++i) t += h[i] * xd[i];
-                g[b] = t;
-            }
-        }
-        for (b = 0; b < nb; ++b) {
-            kqp_real gj;
-            j = jj[b];
-            gj = s->c[j] + g[b];
-            if (st[j] == 2) gj = -gj; /* at an upper bound the multiplier is -g */
-            if (gj < -s->dual_tol) {
-                if (-gj > worst) worst = -gj, jw = n;
-                s->list[n++] = j; /* (n <= k + b: overwrites only entries already read) */
-            }
+    for (; k + 4 <= nfree; k += 4) {
+        const kqp_real *restrict h0 = H + (size_t)fl[k] * nv, *restrict h1 = H + (size_t)fl[k + 1] * nv,
+                       *restrict h2 = H + (size_t)fl[k + 2] * nv, *restrict h3 = H + (size_t)fl[k + 3] * nv;
+        kqp_real a0 = x[fl[k]] - xu[fl[k]], a1 = x[fl[k + 1]] - xu[fl[k + 1]];
+        kqp_real a2 = x[fl[k + 2]] - xu[fl[k + 2]], a3 = x[fl[k + 3]] - xu[fl[k + 3]];
+        for (i = 0; i < nv; ++i) g[i] += (a0 * h0[i] + a1 * h1[i]) + (a2 * h2[i] + a3 * h3[i]);
+    }
+    for (; k < nfree; ++k) {
+        const kqp_real *restrict h = H + (size_t)fl[k] * nv;
+        kqp_real a = x[fl[k]] - xu[fl[k]];
+        for (i = 0; i < nv; ++i) g[i] += a * h[i];
+    }
+    for (j = 0; j < nv; ++j) { /* (the free list is used up: s->list takes the wrong-signed ones) */
+        kqp_real gj;
+        if (!st[j]) continue;
+        gj = st[j] == 2 ? -g[j] : g[j]; /* at an upper bound the multiplier is -g */
+        if (gj < -s->dual_tol) {
+            if (-gj > worst) worst = -gj, jw = n;
+            s->list[n++] = j;
         }
     }
     if (jw > 0) { /* the worst first */
