@@ -98,6 +98,10 @@ def csr_rows(A_ineq: Any, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return A.indptr.astype(np.int32), A.indices.astype(np.int32), A.data.astype(float)
 
 
+#: Iterations per solve when no limit is set (``set_limits(max_iter=None)``), as ``kqp_setup`` sets in C.
+DEFAULT_MAX_ITER = 1000
+
+
 class KQPSolver:
     """Dual active-set QP solver of the exported C controller (see the module docstring).
 
@@ -137,7 +141,7 @@ class KQPSolver:
         self.tol = float(tol)
         self.stage_vars, self.shift_after = int(stage_vars), int(shift_after)
         self.box, self.box_pause = bool(box), max(0, int(box_pause))
-        self._max_iter = 1000
+        self._max_iter = DEFAULT_MAX_ITER
         self._s: _KQP | None = None
 
     def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
@@ -178,7 +182,7 @@ class KQPSolver:
         self._u = np.ascontiguousarray(np.clip(u, -_INF, _INF), dtype=float)
 
     def set_limits(self, *, max_iter: int | None, time_limit: float | None) -> None:
-        self._max_iter = 1000 if max_iter is None else int(max_iter)
+        self._max_iter = DEFAULT_MAX_ITER if max_iter is None else int(max_iter)
         if self._s is not None:
             self._s.max_iter = self._max_iter
 
