@@ -176,7 +176,8 @@ def test_arm_controller_uses_the_noise_model_and_the_valves_play():
     nm = NoiseModel(process_noise=1e-6 * np.eye(2), reconstruction_variance=np.array([0.0, 4.0]))
     ctrl = arm_controller(model, nm)
     assert ctrl.valve_play == pytest.approx(0.04)
-    np.testing.assert_allclose(np.diag(ctrl.estimator._R), [0.01, 4.01])
+    np.testing.assert_allclose(np.diag(ctrl.estimator._R), [0.01, 0.01])  # the filter: marker noise only
+    np.testing.assert_allclose(np.diag(arm_controller(model, nm, reconstruction_noise=True).estimator._R), [0.01, 4.01])
     assert arm_controller(model, nm, valve_play=0.0).valve_play == 0.0
 
 

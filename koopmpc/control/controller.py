@@ -122,10 +122,11 @@ class KoopmanController:
         or reduced, any method.
     data : Dataset, optional
         A recording the model was not fitted on: the filter's process noise is the second
-        moment of the model's one-step lifted residuals on it, and its measurement noise adds
-        to the markers' noise the variance of what the lifted state cannot reconstruct of the
-        current measurement (zero for a full delay model). Required unless ``process_noise`` is
-        given.
+        moment of the model's one-step lifted residuals on it (for a reduced model, the part its
+        base lifting cannot predict, :func:`~koopmpc.estimation.noise_model`), and its
+        measurement noise is the markers' noise (in the internal-model estimation plus the
+        variance of what the lifted state cannot reconstruct of the current measurement).
+        Required unless ``process_noise`` is given.
     input_map : InputMap
         Decision variables, their bounds and the map to the plant's signals (e.g.
         :meth:`InputMap.valves`).
@@ -161,8 +162,12 @@ class KoopmanController:
     disturbance_noise : float, optional
         Random-walk variance of ``d`` per sample (output units squared; default 0.1, x3 in the
         internal-model estimation).
-    reconstruction_noise : bool
-        Add the reconstruction-error variance of ``data`` to the measurement noise.
+    reconstruction_noise : bool, optional
+        Add the reconstruction-error variance of ``data`` to the measurement noise. None
+        (default): only in the internal-model estimation, where it sets how fast the output
+        disturbance follows the measurements; the filter estimates the state itself, so what the
+        lift cannot reconstruct is not measurement noise (docs/reduction.md, "The reduced
+        filter's covariances").
     process_noise, measurement_noise : array_like, optional
         Covariances to use instead of the ones estimated from ``data``: ``(n, n)`` (or
         ``(n,)``/scalar) and ``(p,)`` (or ``(p, p)``/scalar).
@@ -235,7 +240,7 @@ class KoopmanController:
         estimation: Literal["auto", "filter", "internal_model"] = "auto",
         offset_free: bool = True,
         disturbance_noise: float | None = None,
-        reconstruction_noise: bool = True,
+        reconstruction_noise: bool | None = None,
         process_noise: Any = None,
         measurement_noise: Any = None,
         process_noise_scale: float = 1.0,
@@ -260,15 +265,17 @@ class KoopmanController:
         recon = np.zeros(p)
         if estimation not in ("auto", "filter", "internal_model"):
             raise KoopmpcError(f"estimation must be 'auto', 'filter' or 'internal_model', got {estimation!r}")
-        if process_noise is None:
+        estimated = process_noise is None
+        if estimated:
             if noise is None and data is None:
                 raise KoopmpcError("data (a recording the model was not fitted on) is required unless "
                                    "process_noise or noise is given")
             noise = noise_model(model, data) if noise is None else noise
             process_noise = noise.process_noise
-            recon = noise.reconstruction_variance if reconstruction_noise else recon
         self.check = model_check(noise, estimation)
         internal = self.check.estimation == "internal_model"
+        if estimated and (internal if reconstruction_noise is None else reconstruction_noise):
+            recon = noise.reconstruction_variance
         if internal and estimation == "auto":
             warnings.warn(self.check.message, NumericalWarning, stacklevel=2)
         Qw = weight_matrix(process_noise, n, "process_noise") * positive_float(process_noise_scale,

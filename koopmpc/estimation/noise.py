@@ -2,9 +2,14 @@
 
 * :func:`estimate_process_noise`: ``Q`` from the model's one-step lifted residuals
   ``z_{t+1} - A z_t - B u_t`` (what the lifted model, paper eq. liftedSystem, fails to predict).
+* :func:`estimate_lifted_process_noise`: ``Q`` of a reduced model whose lift reads a richer
+  lifting (``z_r = L z``): ``L Sigma L^T``, with ``Sigma`` what the richer lifting's
+  least-squares one-step predictor cannot predict, so that the reduction's own (deterministic)
+  truncation error is not taken for random process noise.
 * :func:`noise_model`: both covariances a lifted filter needs from a model's residuals on a
-  recording it was not fitted on (:class:`NoiseModel`): ``Q`` as above and the per-channel
-  variance of what the lifted state cannot reconstruct of the current measurement.
+  recording it was not fitted on (:class:`NoiseModel`): ``Q`` as above (the lifted one for a
+  reduced model) and the per-channel variance of what the lifted state cannot reconstruct of
+  the current measurement.
 * :func:`estimate_measurement_noise`: ``R`` (diagonal) from the high-frequency content of each
   output channel: the ``k``-th differences of white noise of variance ``s^2`` have variance
   ``binom(2k, k) s^2`` (6 s^2 for second differences), while a motion that is smooth at the
@@ -22,8 +27,10 @@ import numpy as np
 from koopmpc._validation import positive_float, positive_int
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
+from koopmpc.observables import Projected
 
-__all__ = ["NoiseModel", "estimate_measurement_noise", "estimate_process_noise", "noise_model"]
+__all__ = ["NoiseModel", "estimate_lifted_process_noise", "estimate_measurement_noise", "estimate_process_noise",
+           "noise_model"]
 
 #: Ratio of a normal distribution's standard deviation to its median absolute deviation.
 _MAD_TO_STD = 1.482602218505602
@@ -80,6 +87,69 @@ def estimate_process_noise(model: Any, data: Dataset, *, center: bool = False) -
     if center:
         mean = total / count
         Q -= np.outer(mean, mean)
+    return 0.5 * (Q + Q.T)
+
+
+def estimate_lifted_process_noise(model: Any, data: Dataset) -> np.ndarray:
+    """Process-noise covariance of a reduced model's state, carried from the lifting its lift reads.
+
+    A reduced model (:func:`koopmpc.spectral.reduce`) has the observables
+    ``Projected(base, L)``: its state is ``x_t = L z_t`` of the base lifting ``z_t`` (the full
+    model's delay window). Its own one-step residual ``x_{t+1} - A_r x_t - B_r u_t`` holds two
+    things: what the measured history cannot predict, and the truncation's error, a fixed linear
+    function ``(L A - A_r L) z_t + (L B - B_r) u_t`` of the dropped coordinates. A Kalman filter
+    takes its process noise as white and unpredictable, so only the first belongs there. Here it
+    is estimated as ``L Sigma L^T``, ``Sigma`` the second moment of the residuals of the
+    least-squares one-step predictor of the base lifting on ``data``
+    (``z_{t+1} ~ W [z_t; u_t]``, the Hankel DMD regression of the paper's eq. liftedSystem,
+    refitted on ``data``).
+
+    Parameters
+    ----------
+    model : KoopmanModel
+        With ``Projected`` observables, ``r`` states.
+    data : Dataset
+        Recordings with the model's outputs and inputs (the verification half). The predictor is
+        fitted on them: with ``K`` snapshot pairs and ``n + m`` regressors the second moment is
+        low by about the factor ``1 - (n + m) / K`` (2% on the arm's verification half).
+
+    Returns
+    -------
+    ndarray, shape (r, r)
+        ``E_r' E_r / K`` with ``E_r = (Z_next - [Z, U] W) L'`` over the ``K`` snapshot pairs of
+        ``data`` (pairs touched by lost markers dropped, none straddling episodes); zero for
+        data an exact linear system in the base lifting produced, whatever ``A_r``.
+    """
+    obs = getattr(model, "observables", None)
+    if not isinstance(obs, Projected):
+        raise KoopmpcError(f"model must have Projected observables (a reduced model), got {type(obs).__name__}")
+    if not isinstance(data, Dataset):
+        raise KoopmpcError(f"data must be a koopmpc.Dataset, got {type(data).__name__}")
+    L = np.asarray(obs.projection, dtype=float)
+    m = np.asarray(model.B).shape[1]
+    if data.n_inputs != m:
+        raise KoopmpcError(f"data must have {m} inputs (the model's), got {data.n_inputs}")
+    base = obs.base
+    n = L.shape[1]
+    G, X, count = np.zeros((n + m, n + m)), np.zeros((n + m, n)), 0
+    for chunk in base.snapshot_chunks(data):
+        R = np.hstack([chunk.Z, chunk.U])
+        G += R.T @ R
+        X += R.T @ chunk.Z_next
+        count += R.shape[0]
+    if count == 0:
+        raise KoopmpcError("data holds no complete snapshot pair (too short or every pair touched by NaN)")
+    # minimum-norm least squares: exact linear data make the regressors rank deficient (delays of a
+    # low-order system); the residual is what matters, and the second pass computes it directly
+    scale = np.sqrt(np.maximum(np.diag(G), np.finfo(float).tiny))
+    W = np.linalg.lstsq(G / scale[:, None] / scale[None, :], (X / scale[:, None]) @ L.T, rcond=1e-12)[0]
+    W /= scale[:, None]
+    r = L.shape[0]
+    Q = np.zeros((r, r))
+    for chunk in base.snapshot_chunks(data):
+        E = chunk.Z_next @ L.T - np.hstack([chunk.Z, chunk.U]) @ W
+        Q += E.T @ E
+    Q /= count
     return 0.5 * (Q + Q.T)
 
 
@@ -150,7 +220,9 @@ class NoiseModel:
     Attributes
     ----------
     process_noise : numpy.ndarray of shape (n, n)
-        Second moment of the one-step lifted residuals (:func:`estimate_process_noise`).
+        Second moment of the one-step lifted residuals (:func:`estimate_process_noise`), for a
+        reduced model the part its base lifting cannot predict
+        (:func:`estimate_lifted_process_noise`).
     reconstruction_variance : numpy.ndarray of shape (p,)
         Per-channel variance (output units squared) about its mean of ``y_t - C lift(history_t)``:
         what the lifted state cannot represent of the current measurement (zero for a full delay
@@ -193,11 +265,20 @@ def noise_model(model: Any, data: Dataset) -> NoiseModel:
     Returns
     -------
     NoiseModel
+
+    Notes
+    -----
+    For a reduced model (``Projected`` observables) the process noise is
+    :func:`estimate_lifted_process_noise`, not the reduced model's own residual: on the arm's
+    balanced truncation to 16 states its trace is 0.89 mm^2 against 4.9 mm^2, and the closed
+    loop's steady-state error falls from 1.2-2.5x the full model's to 0.9-1.4x on five arm seeds
+    (docs/reduction.md, "The reduced filter's covariances").
     """
     obs = getattr(model, "observables", None)
     if obs is None:
         raise KoopmpcError("model must have observables (to lift data), got none")
-    Q = estimate_process_noise(model, data)
+    lifted = isinstance(obs, Projected)
+    Q = estimate_lifted_process_noise(model, data) if lifted else estimate_process_noise(model, data)
     C = np.asarray(model.C)
     p = C.shape[0]
     total, total_sq, count = np.zeros(p), np.zeros(p), 0
