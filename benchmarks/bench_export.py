@@ -31,9 +31,11 @@ stress models' are their steady states.
 
 One closed loop is run with the default Python controller (DAQP); its measurements and targets
 are replayed to the Python controller with the ``kqp`` backend and to the C library (each
-``kmpc_step`` timed in C, ``CLOCK_MONOTONIC``): double with the shipped Makefile's flags
-(``-O3``, portable), double with ``-march=native`` and float (portable). ``max_du_*`` are the
-largest command differences from the default Python controller; ``memory_bytes`` the C
+``kmpc_step`` timed in C, ``CLOCK_MONOTONIC``; the C replay is repeated ``passes`` times from
+the same reset, 20 (``--quick``: 3), and a step's time is its minimum over the passes, which
+filters out the machine's other jobs; ``median_us_one_pass`` is the first pass's median): double
+with the shipped Makefile's flags (``-O3``, portable), double with ``-march=native`` and float
+(portable). ``max_du_*`` are the largest command differences from the default Python controller; ``memory_bytes`` the C
 library's constant data plus its workspace struct (all of its memory); ``ratio`` a method's
 median over the default Python controller's in the same run.
 
@@ -243,6 +245,24 @@ def _stats(t: np.ndarray) -> dict:
     return {"median_us": 1e6 * float(np.median(t[1:])), "p95_us": 1e6 * float(np.percentile(t[1:], 95))}
 
 
+def c_replays(c: Any, loop: dict, passes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The closed loop's measurements replayed ``passes`` times to the C library ``c``, each pass from the same
+    reset: commands and codes (identical in every pass: checked), each step's minimum time over the passes (the
+    step's cost with the machine's other jobs filtered out) and the first pass's times."""
+    best = one = U = codes = None
+    for k in range(passes):
+        c.reset(*loop["start"])
+        U_k, t_k, codes_k = c.replay(loop["y"], loop["y_ref"])
+        if U is None:
+            U, codes, best, one = U_k, codes_k, t_k, t_k
+        else:
+            if not (np.array_equal(U_k, U) and np.array_equal(codes_k, codes)):
+                raise RuntimeError(f"the C library's pass {k} differs from its first: the step is not deterministic")
+            best = np.minimum(best, t_k)
+    assert U is not None and codes is not None and best is not None and one is not None
+    return U, best, codes, one
+
+
 def run(quick: bool = False) -> list[dict]:
     """Measure the arm's and the stress models at both schedules; ``quick``: fewer steps, and the arm's
     models fitted on 4 minutes of simulated data instead of 30 (a smoke test: other models)."""
@@ -251,6 +271,7 @@ def run(quick: bool = False) -> list[dict]:
     from koopmpc.export import NATIVE_CFLAGS, export_c, load_c
 
     steps = 100 if quick else 300
+    passes = 3 if quick else 20
     rows: list[dict] = []
     tmp = Path(tempfile.mkdtemp(prefix="koopmpc-bench-export-"))
     im = InputMap.valves()
@@ -282,9 +303,9 @@ def run(quick: bool = False) -> list[dict]:
                 rows.append({**base, "method": "Python KoopmanController (kqp)", **_stats(t_kqp),
                              "iterations": float(np.mean(it_kqp)), "max_du": float(np.abs(U_kqp - loop["u"]).max())})
                 for label, c in libs.items():
-                    c.reset(*loop["start"])
-                    U_c, t_c, codes = c.replay(loop["y"], loop["y_ref"])
+                    U_c, t_c, codes, t_one = c_replays(c, loop, passes)
                     rows.append({**base, "method": label, **_stats(t_c), "max_us": 1e6 * float(t_c[1:].max()),
+                                 "median_us_one_pass": 1e6 * float(np.median(t_one[1:])), "passes": passes,
                                  "fallbacks": int(np.sum(codes != 0)), "max_du": float(np.abs(U_c - loop["u"]).max()),
                                  "memory_bytes": c.static_memory_bytes, "data_bytes": c.data_bytes,
                                  "workspace_bytes": c.workspace_bytes})  # fmt: skip

@@ -133,6 +133,27 @@ def test_forced_solver_failure_gives_the_same_fallback(linear):
     assert np.all(u_c >= [-1.0, -0.5]) and np.all(u_c <= [1.0, 0.8])
 
 
+def test_reset_starts_afresh_bit_for_bit_and_keeps_the_iteration_budget(linear, tmp_path):
+    """The same history and measurements after a second reset give the same commands to the last bit (the
+    QP solver's warm start, factor and pause state are not carried over), with bounds only (the box-only
+    method, whose factor outlives a solve) and with rate limits; an iteration budget set before the reset
+    still holds after it."""
+    A0, B0, model, _, rate_lib = linear
+    box_lib = load_c(export_c(_linear_controller(model, du_max=None, horizon=30), tmp_path / "box"))
+    for lib in (box_lib, rate_lib):
+        lib.set_max_iter(1000)
+        (u1, st1), = _linear_run(A0, B0, [lib], steps=150, seed=4)
+        (u2, st2), = _linear_run(A0, B0, [lib], steps=150, seed=4)
+        assert max(s.iterations for s in st1) > 0  # the solver's state mattered: bounds were active
+        assert np.array_equal(u1, u2)
+        assert [s.iterations for s in st1] == [s.iterations for s in st2]
+    rate_lib.set_max_iter(0)
+    (u0, st0), = _linear_run(A0, B0, [rate_lib], steps=3, seed=4)
+    rate_lib.set_max_iter(1000)
+    assert all(s.fallback == "reference_input" for s in st0)  # no plan yet: the reference input
+    assert np.all(u0 >= [-1.0, -0.5]) and np.all(u0 <= [1.0, 0.8])
+
+
 def test_valve_play_compensation_and_a_new_export_into_the_same_folder(tmp_path):
     """The controller's play inverse in C; re-exporting into a folder loads the new library."""
     import inspect

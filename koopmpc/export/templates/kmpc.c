@@ -36,20 +36,28 @@ static kmpc_real dot(const kmpc_real *a, const kmpc_real *b, int n)
 
 size_t kmpc_workspace_bytes(void) { return sizeof(kmpc_t); }
 
-int kmpc_init(kmpc_t *c)
+/* the QP solver of each problem set up from its data: no warm start, factor or pause carried over
+ * (kmpc_init, and kmpc_reset, which keeps the iteration budget) */
+static void qp_setup_all(kmpc_t *c)
 {
     int q;
-    memset(c, 0, sizeof(*c));
-    for (q = 0; q < KMPC_NQP; ++q)
-    {
+    for (q = 0; q < KMPC_NQP; ++q) {
+        int max_iter = c->qp[q].max_iter;
         kqp_setup(&c->qp[q], KMPC_NV, KMPC_NR, kmpc_qp_J0[q], kmpc_rate_ptr, kmpc_rate_idx, kmpc_rate_val,
                   c->qp_mem[q], c->qp_imem[q]);
+        if (c->started) c->qp[q].max_iter = max_iter;
         c->qp[q].stage_vars = KMPC_M;
         c->qp[q].stage_rows = KMPC_HOR > 1 ? KMPC_NR / (KMPC_HOR - 1) : 0;
         c->qp[q].shift_after = KMPC_SHIFT_AFTER;
         c->qp[q].use_box = c->qp[q].use_box && KMPC_QP_BOX; /* (bounds only: kbox first) */
         c->qp[q].box_pause = KMPC_QP_BOX_PAUSE;
     }
+}
+
+int kmpc_init(kmpc_t *c)
+{
+    memset(c, 0, sizeof(*c));
+    qp_setup_all(c);
     return KMPC_OK;
 }
 
@@ -251,6 +259,7 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
     for (k = 0; k < KMPC_NHUNIT; ++k)
         if (kmpc_H_unit_cols[k] < KMPC_N) c->x[KMPC_N + kmpc_H_unit_rows[k]] -= c->x[kmpc_H_unit_cols[k]];
 #endif
+    if (c->started) qp_setup_all(c); /* (after kmpc_init it is already fresh) */
     memcpy(c->u_prev, u_held, sizeof(c->u_prev));
     memcpy(c->cmd, u_held, sizeof(c->cmd));
     memcpy(c->e_prev, u_held, sizeof(c->e_prev));

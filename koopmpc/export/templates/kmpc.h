@@ -78,8 +78,10 @@ int kmpc_init(kmpc_t *c);
  * sample, oldest first; NULL / 0 rows: the lower bounds throughout, a start from rest); u_held
  * (KMPC_M): the command the plant holds now, until the first step (NULL: the last row of
  * u_history). A channel lost in every row takes the rest output (when exported with one), else
- * the model's steady-state output for the last command. Returns KMPC_OK or KMPC_ERR_ARGUMENT
- * (non-finite commands, u_held outside the bounds). */
+ * the model's steady-state output for the last command. A second reset also sets the QP solver up
+ * afresh (no warm start, factor or pause carried over; the iteration budget is kept; O((N m)^3),
+ * about a millisecond at N m = 90), so the same history and measurements give the same commands bit
+ * for bit. Returns KMPC_OK or KMPC_ERR_ARGUMENT (non-finite commands, u_held outside the bounds). */
 int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_real *u_history, int n_u_rows,
                const kmpc_real *u_held);
 /* One sample: the new measurement y (KMPC_P, NaN = lost) and the reference y_ref (KMPC_P);
