@@ -3,9 +3,12 @@
 A known linear system with full-state output ``y_{t+1} = A y_t + B u_t + w_t`` lifted by
 ``Identity`` is exact in its lifting: the least-squares one-step predictor of the lifting
 recovers ``A, B`` and leaves ``w``. A "reduced" model reads ``x = L y`` (``Projected``) with
-dynamics of its own (deliberately wrong); its process noise must be ``L Sigma L^T`` with
-``Sigma`` the sample covariance of ``w``, whatever its dynamics, and zero for noise-free data,
-while its own one-step residual holds the truncation's error.
+dynamics of its own (deliberately wrong); read through its lift (``consistency=None``) its
+process noise must be ``L Sigma L^T`` with ``Sigma`` the sample covariance of ``w``, whatever
+its dynamics, and zero for noise-free data, while its own one-step residual holds the
+truncation's error. An exact reduction (one block of a block-diagonal system, the other block
+alone driven by noise) given a wrong lift: the reading its dynamics explain best is the kept
+block itself, so its process noise is zero.
 """
 
 from __future__ import annotations
@@ -56,7 +59,7 @@ def test_lifted_process_noise_is_the_projected_noise_covariance():
     std = np.array([0.3, 0.1, 0.2, 0.05])
     data, w = simulate(20000, std)
     model = reduced()
-    Q = estimate_lifted_process_noise(model, data)
+    Q = estimate_lifted_process_noise(model, data, consistency=None)
     # the least-squares residual is w minus its projection on the 6 regressors: relative bias ~6/K
     np.testing.assert_allclose(Q, L @ (w.T @ w / w.shape[0]) @ L.T, rtol=2e-3, atol=1e-5)
     # and exactly the reference least-squares residual (numpy's solver on the stacked matrices)
@@ -76,8 +79,8 @@ def test_lifted_process_noise_does_not_depend_on_the_reduced_dynamics(seed, r):
     data, _ = simulate(300, 0.1, seed=seed % 1000)
     rng = np.random.default_rng(seed)
     L_ = rng.standard_normal((r, 4))
-    Q1 = estimate_lifted_process_noise(reduced(L_, 0.5 * np.eye(r)), data)
-    Q2 = estimate_lifted_process_noise(reduced(L_, rng.uniform(-0.9, 0.9, (r, r))), data)
+    Q1 = estimate_lifted_process_noise(reduced(L_, 0.5 * np.eye(r)), data, consistency=None)
+    Q2 = estimate_lifted_process_noise(reduced(L_, rng.uniform(-0.9, 0.9, (r, r))), data, consistency=None)
     np.testing.assert_allclose(Q1, Q2, rtol=1e-12, atol=1e-15)
     assert Q1.shape == (r, r) and np.all(np.linalg.eigvalsh(Q1) >= -1e-12)
 
@@ -87,13 +90,30 @@ def test_lost_readings_drop_their_pairs():
     y = data.episodes[0].y.copy()
     y[500, 2] = np.nan
     lost = Dataset(y, data.episodes[0].u, 0.1)
-    Q = estimate_lifted_process_noise(reduced(), lost)
+    Q = estimate_lifted_process_noise(reduced(), lost, consistency=None)
     keep = np.ones(y.shape[0] - 1, bool)
     keep[[499, 500]] = False  # the pairs that touch sample 500
     R = np.hstack([y[:-1], data.episodes[0].u[:-1]])[keep]
     Yn = y[1:][keep]
     E = (Yn - R @ np.linalg.lstsq(R, Yn, rcond=None)[0]) @ L.T
     np.testing.assert_allclose(Q, E.T @ E / E.shape[0], rtol=1e-9)
+
+
+def test_the_consistent_reading_of_an_exact_reduction_carries_none_of_the_dropped_states_noise():
+    A2 = np.array([[0.6, 0.0, 0.0, 0.0], [0.1, 0.7, 0.0, 0.0], [0.0, 0.0, 0.5, 0.2], [0.0, 0.0, -0.2, 0.4]])
+    B2 = np.array([[0.5, 0.1], [0.2, 0.4], [0.3, 0.0], [0.0, 0.3]])  # the kept block's B (rows 0-1) has rank 2
+    rng = np.random.default_rng(4)
+    u = rng.uniform(-1.0, 1.0, (3000, 2))
+    y = np.zeros((3000, 4))
+    for t in range(2999):  # only the dropped block (states 2-3) is driven by noise
+        y[t + 1] = A2 @ y[t] + B2 @ u[t] + np.r_[0.0, 0.0, 0.2 * rng.standard_normal(2)]
+    data = Dataset(y, u, 0.1)
+    wrong = np.array([[1.0, 0.0, 0.3, 0.1], [0.0, 1.0, -0.2, 0.4]])  # reads the noisy block too
+    model = KoopmanModel(A2[:2, :2], B2[:2], np.eye(4)[:, :2], dt=0.1, observables=Projected(Identity(), wrong))
+    through_lift = estimate_lifted_process_noise(model, data, consistency=None)
+    assert np.trace(through_lift) > 1e-3
+    np.testing.assert_allclose(estimate_lifted_process_noise(model, data), 0.0, atol=1e-9)
+    np.testing.assert_allclose(noise_model(model, data).process_noise, 0.0, atol=1e-9)
 
 
 def test_lifted_process_noise_rejects_what_it_cannot_use():

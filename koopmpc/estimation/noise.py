@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import comb
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -28,9 +29,17 @@ from koopmpc._validation import positive_float, positive_int
 from koopmpc.data import Dataset
 from koopmpc.errors import KoopmpcError
 from koopmpc.observables import Projected
+from koopmpc.spectral.balanced import regression_lift
 
 __all__ = ["NoiseModel", "estimate_lifted_process_noise", "estimate_measurement_noise", "estimate_process_noise",
            "noise_model"]
+
+#: Weight of the dynamic-consistency term of the reading that carries a reduced model's process noise
+#: (:func:`estimate_lifted_process_noise`; the lift's own weight is 3.5). The arm's balanced truncation to 16
+#: states, nominal arm seeds 101-110, both poses: steady-state error 0.63-1.24x the full model's (weight 3000),
+#: 0.68-1.34x (300), 0.72-1.61x (10), 0.76-1.70x (the lift itself); docs/reduction.md, "The reduced filter's
+#: covariances".
+READING_CONSISTENCY = 3000.0
 
 #: Ratio of a normal distribution's standard deviation to its median absolute deviation.
 _MAD_TO_STD = 1.482602218505602
@@ -90,7 +99,8 @@ def estimate_process_noise(model: Any, data: Dataset, *, center: bool = False) -
     return 0.5 * (Q + Q.T)
 
 
-def estimate_lifted_process_noise(model: Any, data: Dataset) -> np.ndarray:
+def estimate_lifted_process_noise(model: Any, data: Dataset, *,
+                                  consistency: float | None = READING_CONSISTENCY) -> np.ndarray:
     """Process-noise covariance of a reduced model's state, carried from the lifting its lift reads.
 
     A reduced model (:func:`koopmpc.spectral.reduce`) has the observables
@@ -99,10 +109,13 @@ def estimate_lifted_process_noise(model: Any, data: Dataset) -> np.ndarray:
     things: what the measured history cannot predict, and the truncation's error, a fixed linear
     function ``(L A - A_r L) z_t + (L B - B_r) u_t`` of the dropped coordinates. A Kalman filter
     takes its process noise as white and unpredictable, so only the first belongs there. Here it
-    is estimated as ``L Sigma L^T``, ``Sigma`` the second moment of the residuals of the
+    is estimated as ``M Sigma M^T``, ``Sigma`` the second moment of the residuals of the
     least-squares one-step predictor of the base lifting on ``data``
     (``z_{t+1} ~ W [z_t; u_t]``, the Hankel DMD regression of the paper's eq. liftedSystem,
-    refitted on ``data``).
+    refitted on ``data``), and ``M`` the reading of the base lifting whose sequence the reduced
+    dynamics explain best: :func:`koopmpc.spectral.balanced.regression_lift` on ``data`` with
+    the dynamic-consistency weight ``consistency`` (the state the filter propagates follows
+    ``A_r``, so the innovation enters it as it enters that reading), from ``L``.
 
     Parameters
     ----------
@@ -112,11 +125,14 @@ def estimate_lifted_process_noise(model: Any, data: Dataset) -> np.ndarray:
         Recordings with the model's outputs and inputs (the verification half). The predictor is
         fitted on them: with ``K`` snapshot pairs and ``n + m`` regressors the second moment is
         low by about the factor ``1 - (n + m) / K`` (2% on the arm's verification half).
+    consistency : float or None
+        Weight of the reading's dynamic-consistency term (default :data:`READING_CONSISTENCY`);
+        None: ``M = L``, the model's own lift.
 
     Returns
     -------
     ndarray, shape (r, r)
-        ``E_r' E_r / K`` with ``E_r = (Z_next - [Z, U] W) L'`` over the ``K`` snapshot pairs of
+        ``E_r' E_r / K`` with ``E_r = (Z_next - [Z, U] W) M'`` over the ``K`` snapshot pairs of
         ``data`` (pairs touched by lost markers dropped, none straddling episodes); zero for
         data an exact linear system in the base lifting produced, whatever ``A_r``.
     """
@@ -130,6 +146,11 @@ def estimate_lifted_process_noise(model: Any, data: Dataset) -> np.ndarray:
     if data.n_inputs != m:
         raise KoopmpcError(f"data must have {m} inputs (the model's), got {data.n_inputs}")
     base = obs.base
+    if consistency is not None:
+        lifting = SimpleNamespace(observables=base, n_lift=L.shape[1], n_outputs=np.asarray(model.C).shape[0],
+                                  n_inputs=m)
+        L = regression_lift(lifting, np.asarray(model.A, dtype=float), np.asarray(model.B, dtype=float),
+                            np.asarray(model.C, dtype=float), data, L, consistency=float(consistency))
     n = L.shape[1]
     G, X, count = np.zeros((n + m, n + m)), np.zeros((n + m, n)), 0
     for chunk in base.snapshot_chunks(data):
