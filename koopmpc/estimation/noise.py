@@ -291,9 +291,10 @@ def noise_model(model: Any, data: Dataset) -> NoiseModel:
     -----
     For a reduced model (``Projected`` observables) the process noise is
     :func:`estimate_lifted_process_noise`, not the reduced model's own residual: on the arm's
-    balanced truncation to 16 states its trace is 0.89 mm^2 against 4.9 mm^2, and the closed
-    loop's steady-state error falls from 1.2-2.5x the full model's to 0.9-1.4x on five arm seeds
-    (docs/reduction.md, "The reduced filter's covariances").
+    balanced truncation to 16 states its trace is 0.12 mm^2 against 4.9 mm^2 for its own
+    residual, and the closed loop's steady-state error on the nominal arm falls from 1.2-2.5x the
+    full model's to 0.6-1.1x on arm seeds 101-105 (docs/reduction.md, "The reduced filter's
+    covariances").
     """
     obs = getattr(model, "observables", None)
     if obs is None:

@@ -339,7 +339,8 @@ def _report(
         f"same for every model: MPC horizon {DEFAULT_HORIZON}, Q = {DEFAULT_Q_PER_MM2:g} per mm^2, R = "
         f"{DEFAULT_R_PER_DUTY2:g}, S = {DEFAULT_S_PER_DUTY2:g} per duty^2; steady-state lifted Kalman filter with "
         "process noise from the model's one-step residuals on the verification half (a reduced model: what its base "
-        "lifting cannot predict there, carried through its lift; `docs/reduction.md`), measurement noise (0.1 mm)^2 "
+        "lifting cannot predict there, read as its reduced dynamics see it; `docs/reduction.md`), measurement noise "
+        "(0.1 mm)^2 "
         "(in the internal-model estimation plus the model's reconstruction error of the markers on that half: "
         + ", ".join(f"{k} {_fmt(v, 2)} mm" for k, v in settings["reconstruction_rms_mm"].items())
         + f" RMS), output disturbance (random walk {DEFAULT_DISTURBANCE_NOISE_MM2:g} mm^2 per sample); the valves' "
