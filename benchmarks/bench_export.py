@@ -58,7 +58,6 @@ import numpy as np
 
 from benchmarks.bench_mpc import delay_model, reduced_model
 from koopmpc.control import InputMap, KoopmanController
-from koopmpc.control.controller import DEFAULT_MARKER_NOISE_MM
 from koopmpc.errors import NumericalWarning
 from koopmpc.model import KoopmanModel
 from koopmpc.observables import Delays, Projected
@@ -138,8 +137,7 @@ def arm_cases(duration_s: float = 1800.0) -> list[Case]:
 
         def controller(model=model, noise=noise, **options) -> KoopmanController:
             # the controller's defaults for this noise model (as KoopmanController(model, verify))
-            return KoopmanController(model, process_noise=noise.process_noise, measurement_noise=np.maximum(
-                DEFAULT_MARKER_NOISE_MM**2 + noise.reconstruction_variance, 1e-8), **options)
+            return KoopmanController(model, noise=noise, **options)
 
         cases.append(Case(name, model, controller, z0, y_hist, poses,
                           lambda rng, L=L: L @ rng.normal(size=L.shape[1])))

@@ -55,6 +55,23 @@ def test_noise_free_data_give_zero_lifted_process_noise_but_a_nonzero_own_residu
     np.testing.assert_allclose(noise_model(model, data).process_noise, 0.0, atol=1e-12)
 
 
+def test_the_filter_from_data_uses_the_same_process_noise_rule():
+    """``LiftedKalmanFilter.from_data`` of a reduced model takes what its lifting cannot predict (zero for
+    noise-free data), of a full model its own residual: the rule ``noise_model`` applies."""
+    from koopmpc.estimation import LiftedKalmanFilter, model_process_noise
+
+    data, _ = simulate(400, 0.0)
+    model = reduced()
+    kf = LiftedKalmanFilter.from_data(model, data, mode="steady_state")
+    np.testing.assert_allclose(kf.steady_state_gain, 0.0, atol=1e-9)  # no process noise: the model is trusted
+    own = LiftedKalmanFilter(model, estimate_process_noise(model, data), 1e-2, mode="steady_state")
+    assert np.abs(own.steady_state_gain).max() > 1e-2  # (with its own residual as process noise it is not)
+    np.testing.assert_array_equal(model_process_noise(model, data), noise_model(model, data).process_noise)
+    full = KoopmanModel(A, B, np.eye(4), dt=0.1, observables=Identity())
+    noisy, _ = simulate(400, 0.1, seed=3)
+    np.testing.assert_array_equal(model_process_noise(full, noisy), estimate_process_noise(full, noisy))
+
+
 def test_lifted_process_noise_is_the_projected_noise_covariance():
     std = np.array([0.3, 0.1, 0.2, 0.05])
     data, w = simulate(20000, std)

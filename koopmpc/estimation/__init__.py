@@ -3,8 +3,8 @@
 :class:`LiftedKalmanFilter` estimates the lifted state ``z`` of ``z+ = A z + B u + w``,
 ``y = C z + v`` from noisy marker data with lost readings (NaN), optionally with a constant
 output or input disturbance for offset-free control. :func:`estimate_process_noise` (a reduced
-model: :func:`estimate_lifted_process_noise`) and :func:`estimate_measurement_noise` estimate ``Q``
-and ``R`` from recordings;
+model: :func:`estimate_lifted_process_noise`; :func:`model_process_noise` picks the one a model
+needs) and :func:`estimate_measurement_noise` estimate ``Q`` and ``R`` from recordings;
 :func:`noise_model` gives both covariances a model's filter needs from its residuals.
 """
 
@@ -14,6 +14,7 @@ from koopmpc.estimation.noise import (
     estimate_lifted_process_noise,
     estimate_measurement_noise,
     estimate_process_noise,
+    model_process_noise,
     noise_model,
 )
 
@@ -24,5 +25,6 @@ __all__ = [
     "estimate_measurement_noise",
     "estimate_process_noise",
     "fill_missing_history",
+    "model_process_noise",
     "noise_model",
 ]

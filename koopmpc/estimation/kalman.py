@@ -36,7 +36,7 @@ from koopmpc.estimation.augmented import DEFAULT_DISTURBANCE_RATIO, DisturbanceM
 from koopmpc.estimation.gains import MAX_CACHED_PATTERNS, PatternGains, SteadyStatePrior, correct_lost
 from koopmpc.estimation.gains import steady_state_prior as _solve_prior
 from koopmpc.estimation.gains import symmetric as _symmetric
-from koopmpc.estimation.noise import estimate_measurement_noise, estimate_process_noise
+from koopmpc.estimation.noise import estimate_measurement_noise, model_process_noise
 from koopmpc.estimation.startup import checked_histories, fill_missing_history, start_history
 from koopmpc.estimation.startup import rest_output as _rest_output
 from koopmpc.protocols import LinearModel, StateSpaceModel
@@ -58,8 +58,9 @@ class LiftedKalmanFilter:
         also needs ``model.lift`` (a model with observables).
     process_noise : float, array_like of shape (n,) or (n, n)
         Covariance ``Q`` of ``w`` per sample, in lifted units squared (scalar: ``Q = q I``,
-        vector: diagonal). Positive semi-definite. :func:`estimate_process_noise` estimates it
-        from the model's one-step residuals.
+        vector: diagonal). Positive semi-definite.
+        :func:`~koopmpc.estimation.noise.model_process_noise` estimates it from the model's
+        one-step residuals (a reduced model's: what its base lifting cannot predict).
     measurement_noise : float, array_like of shape (p,) or (p, p)
         Covariance ``R`` of ``v``, in output units squared (mm^2 for the arm). Positive definite.
         :func:`estimate_measurement_noise` estimates it from data.
@@ -202,13 +203,14 @@ class LiftedKalmanFilter:
     ) -> LiftedKalmanFilter:
         """A filter whose noise covariances are estimated from ``data`` (a :class:`~koopmpc.Dataset`).
 
-        ``Q`` comes from :func:`estimate_process_noise` (the model's one-step lifted residuals) and
+        ``Q`` comes from :func:`~koopmpc.estimation.noise.model_process_noise` (the model's
+        one-step lifted residuals; for a reduced model what its base lifting cannot predict) and
         ``R`` from :func:`estimate_measurement_noise` (high-frequency content of each marker
         channel). Other arguments as in the constructor.
         """
         return cls(
             model,
-            estimate_process_noise(model, data),
+            model_process_noise(model, data),
             estimate_measurement_noise(data),
             disturbance=disturbance,
             mode=mode,

@@ -32,7 +32,7 @@ from koopmpc.observables import Projected
 from koopmpc.spectral.balanced import regression_lift
 
 __all__ = ["NoiseModel", "estimate_lifted_process_noise", "estimate_measurement_noise", "estimate_process_noise",
-           "noise_model"]
+           "model_process_noise", "noise_model"]
 
 #: Weight of the dynamic-consistency term of the reading that carries a reduced model's process noise
 #: (:func:`estimate_lifted_process_noise`; the lift's own weight is 3.5). The arm's balanced truncation to 16
@@ -273,6 +273,22 @@ class NoiseModel:
         return self.reconstruction_rms_mm**2 / self.output_variance if self.output_variance > 0 else 0.0
 
 
+def model_process_noise(model: Any, data: Dataset) -> np.ndarray:
+    """The process-noise covariance a lifted filter of ``model`` uses, from ``data``.
+
+    :func:`estimate_lifted_process_noise` for a reduced model (``Projected`` observables: its own
+    residual is mostly its truncation error, which is deterministic), else
+    :func:`estimate_process_noise` (the model's one-step lifted residuals).
+
+    Returns
+    -------
+    numpy.ndarray of shape (n, n)
+    """
+    if isinstance(getattr(model, "observables", None), Projected):
+        return estimate_lifted_process_noise(model, data)
+    return estimate_process_noise(model, data)
+
+
 def noise_model(model: Any, data: Dataset) -> NoiseModel:
     """Estimate the :class:`NoiseModel` of ``model`` from ``data``.
 
@@ -299,8 +315,7 @@ def noise_model(model: Any, data: Dataset) -> NoiseModel:
     obs = getattr(model, "observables", None)
     if obs is None:
         raise KoopmpcError("model must have observables (to lift data), got none")
-    lifted = isinstance(obs, Projected)
-    Q = estimate_lifted_process_noise(model, data) if lifted else estimate_process_noise(model, data)
+    Q = model_process_noise(model, data)
     C = np.asarray(model.C)
     p = C.shape[0]
     total, total_sq, count = np.zeros(p), np.zeros(p), 0
