@@ -146,7 +146,7 @@ def estimate_lifted_process_noise(model: Any, data: Dataset, *,
     if data.n_inputs != m:
         raise KoopmpcError(f"data must have {m} inputs (the model's), got {data.n_inputs}")
     base = obs.base
-    if consistency is not None:
+    if consistency is not None:  # (regression_lift reads a lifting's observables and sizes: the base lifting's here)
         lifting = SimpleNamespace(observables=base, n_lift=L.shape[1], n_outputs=np.asarray(model.C).shape[0],
                                   n_inputs=m)
         L = regression_lift(lifting, np.asarray(model.A, dtype=float), np.asarray(model.B, dtype=float),
