@@ -355,23 +355,25 @@ def _claims(by_key: Mapping[str, Any], sizes: Sequence[int], ctx: StudyContext) 
 
 # ============================================================================ closed-loop check
 def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, seconds: float = 30.0,
-                      marker_noise_mm: float = 0.1, **controller_options: Any) -> list[dict[str, Any]]:
+                      marker_noise_mm: float = 0.1, arm_seed: int | None = None,
+                      **controller_options: Any) -> list[dict[str, Any]]:
     """Every model in closed loop on both poses, nominal and mismatched arm, with the same controller settings.
 
     The arm's :func:`~koopmpc.experiments.closed_loop.arm_controller` (the library's
     :class:`~koopmpc.control.KoopmanController` defaults, identical for every model) on the
-    closed-loop study's arms (seed ``seed + 101``, marker noise, 10% lost readings), and the
-    pose study's open-loop LQR plan of the same model on the same arms.
+    closed-loop study's arms (seed ``arm_seed``, default ``seed + 101`` as in the reproduction,
+    marker noise, 10% lost readings), and the pose study's open-loop LQR plan of the same model
+    on the same arms.
 
     Returns
     -------
     list of dict
         One row per (model, arm, pose): steady-state and RMS error (mm) closed and open loop,
-        the controller's median time per sample (ms).
+        the controller's median time per sample (ms), the arm's seed.
     """
-    nominal = ArmSpec(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
-    mismatched = ArmSpec.mismatched(seed=seed + ARM_SEED_OFFSET, marker_noise_mm=marker_noise_mm,
-                                    dropout=DEFAULT_DROPOUT)
+    arm_seed = seed + ARM_SEED_OFFSET if arm_seed is None else int(arm_seed)
+    nominal = ArmSpec(seed=arm_seed, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
+    mismatched = ArmSpec.mismatched(seed=arm_seed, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
     rest_y = nominal.rest_markers_mm()
     poses = choose_poses(verify, seed=seed, rest_y=rest_y)
     rows = []
@@ -389,7 +391,8 @@ def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, 
                         open_ss, open_rms = opened.steady_state_error_mm, opened.rms_error_mm
                     except KoopmpcError:  # an LQR that cannot be built is reported as missing
                         open_ss = open_rms = None
-                rows.append({"model": key, "n_lift": int(model.n_lift), "arm": arm.label, "pose": name,
+                rows.append({"model": key, "n_lift": int(model.n_lift), "arm": arm.label, "arm_seed": arm_seed,
+                             "pose": name,
                              "steady_state_mm": closed.steady_state_error_mm, "rms_mm": closed.rms_error_mm,
                              "step_ms": closed.step_time_ms.get("median"),
                              "open_loop_steady_state_mm": open_ss, "open_loop_rms_mm": open_rms})
@@ -407,6 +410,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-closed-loop", action="store_true")
     ap.add_argument("--closed-loop-models", default=None, help="comma-separated keys to run in closed loop "
                     "(default: all)")
+    ap.add_argument("--arm-seeds", default=None, help="comma-separated seeds of the closed-loop arms (default: "
+                    "seed + 101, the reproduction's)")
     ap.add_argument("--out", default=None, help="JSON file for the rows")
     args = ap.parse_args(argv)
     clean = paper_dataset(args.duration, marker_noise_mm=0.0, seed=args.seed, cache_dir=args.cache, progress=False)
@@ -426,9 +431,12 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"transfer-matrix error {frequency_response_error(full, model):.3f}", flush=True)
     if not args.no_closed_loop:
         keys = args.closed_loop_models.split(",") if args.closed_loop_models else list(models)
-        for row in closed_loop_check({k: models[k] for k in keys}, verify, seed=args.seed):
+        arm_seeds = [int(s) for s in args.arm_seeds.split(",") if s] if args.arm_seeds else [None]
+        for row in (r for a in arm_seeds
+                    for r in closed_loop_check({k: models[k] for k in keys}, verify, seed=args.seed, arm_seed=a)):
             out["closed_loop"].append(row)
-            print(f"{row['model']:>12} {row['arm']:>10} {row['pose']:>9}: closed {row['steady_state_mm']:.2f} / "
+            print(f"{row['model']:>12} {row['arm']:>10} {row['arm_seed']:>4} {row['pose']:>9}: closed "
+                  f"{row['steady_state_mm']:.2f} / "
                   f"{row['rms_mm']:.2f} mm, open {_fmt(row['open_loop_steady_state_mm'])} / "
                   f"{_fmt(row['open_loop_rms_mm'])} mm, {_fmt(row['step_ms'])} ms", flush=True)
     if args.out:
