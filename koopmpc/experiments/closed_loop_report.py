@@ -36,6 +36,9 @@ TARGET_TRACKING_MM = 3.5
 TRACKING_MODEL = "input_delays"
 TARGET_SIDE_LOAD_MM = 1.5
 TARGET_STEP_MS = 1.0
+#: The reduced model judged against the full one (16 balanced states), and its steady-state ratio target.
+REDUCED_MODEL = "balanced16"
+TARGET_REDUCED_RATIO = 1.5
 
 
 def _fmt(x: Any, digits: int = 1) -> str:
@@ -116,7 +119,13 @@ def _targets(summary: Mapping[str, Any], keys: Sequence[str], tracking: Mapping[
     load = push.get("runs", {}).get("closed_loop_mpc", {}).get("steady_state_mm")
     step_ms = by_model.get("full", {}).get("step_us", float("nan")) / 1e3
     finite_ss = [v for v in full_ss.values() if v is not None]
+    # the reduced model's steady state against the full model's, per arm and pose (same settings)
+    reduced = {f"{arm}/{p}": (e[label].get(REDUCED_MODEL), e[label].get("full")) for p, e in summary.items()
+               for arm, label in (("nominal", "closed_loop_mpc"), ("mismatched", "mismatch_closed_loop_mpc"))}
+    ratios = {k: a / b for k, (a, b) in reduced.items() if a is not None and b}
     return {
+        "reduced_model": REDUCED_MODEL, "reduced_ratio": ratios,
+        "reduced_ratio_met": bool(ratios) and all(v <= TARGET_REDUCED_RATIO for v in ratios.values()),
         "full_steady_state_mm": full_ss,
         "full_steady_state_met": bool(finite_ss) and all(v <= TARGET_STEADY_STATE_MM for v in finite_ss),
         "rms_cases": rms_cases, "rms_met": all(v["met"] for v in rms_cases.values()),
@@ -368,6 +377,10 @@ def _report(
         + f" mm | {_yes(targets['tracking_met'])} |",
         f"| 0.1 N side load rejected to <= 1.5 mm | {_fmt(targets['side_load_mm'], 2)} mm | "
         f"{_yes(targets['side_load_met'])} |",
+        *([f"| {model_display_name(targets['reduced_model'], n_lift.get(targets['reduced_model'], 0))}, steady state "
+           f"<= {TARGET_REDUCED_RATIO:g}x the full model's, same settings, both poses and arms | "
+           + ", ".join(f"{k} {_fmt(v, 2)}x" for k, v in targets["reduced_ratio"].items())
+           + f" | {_yes(targets['reduced_ratio_met'])} |"] if targets.get("reduced_ratio") else []),
         f"| bound violations = 0 | {targets['violations']} | {_yes(targets['violations'] == 0)} |",
         f"| estimator + controller <= 1 ms median per sample at n = 495 | {_fmt(targets['step_ms_full'], 3)} ms | "
         f"{_yes(targets['step_met'])} |",
