@@ -136,12 +136,13 @@ def test_forced_solver_failure_gives_the_same_fallback(linear):
 def test_reset_starts_afresh_bit_for_bit_and_keeps_the_iteration_budget(linear, tmp_path):
     """The same history and measurements after a second reset give the same commands to the last bit (the
     QP solver's warm start, factor and pause state are not carried over), with bounds only (the box-only
-    method, whose factor outlives a solve) and with rate limits; an iteration budget set before the reset
-    still holds after it."""
+    method, whose factor outlives a solve) and with rate limits, in C and in the Python controller with the
+    same solver; an iteration budget set before the reset still holds after it."""
     A0, B0, model, _, rate_lib = linear
     box_lib = load_c(export_c(_linear_controller(model, du_max=None, horizon=30), tmp_path / "box"))
-    for lib in (box_lib, rate_lib):
-        lib.set_max_iter(1000)
+    box_py = _linear_controller(model, du_max=None, horizon=30, solver="kqp", solver_options={"stage_vars": 2})
+    rate_lib.set_max_iter(1000)
+    for lib in (box_lib, rate_lib, box_py):
         (u1, st1), = _linear_run(A0, B0, [lib], steps=150, seed=4)
         (u2, st2), = _linear_run(A0, B0, [lib], steps=150, seed=4)
         assert max(s.iterations for s in st1) > 0  # the solver's state mattered: bounds were active

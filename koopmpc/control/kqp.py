@@ -155,27 +155,35 @@ class KQPSolver:
         l, u = np.asarray(l, float), np.asarray(u, float)
         if l.shape != (nv + nr,) or u.shape != (nv + nr,):
             raise KoopmpcError(f"l and u must have shape ({nv + nr},), got {l.shape} and {u.shape}")
+        if self.stage_vars > 0 and nv % self.stage_vars:
+            raise KoopmpcError(f"stage_vars = {self.stage_vars} does not divide the {nv} variables")
         self._lib = _library()
         self._mem = np.zeros(self._lib.kqp_mem_reals(nv, nr))
         self._imem = np.zeros(self._lib.kqp_mem_ints(nv, nr), dtype=np.intc)
         self._s = _KQP()
+        self._nv, self._nr = nv, nr
+        self.reset()
+        self._set_bounds(l, u)
+        self._x = np.ctypeslib.as_array((ctypes.c_double * nv).from_address(self._s.x))
+        self._dual = np.zeros(nv + nr)
+
+    def reset(self) -> None:
+        """Set the C solver up afresh from the QP of :meth:`setup`: no warm start, factor or pause carried
+        over (as the exported library's ``kmpc_reset``), so the same QPs give the same solutions bit for bit.
+        The iteration limit is kept."""
+        assert self._s is not None, "KQPSolver.reset called before setup"
+        nv, nr = self._nv, self._nr
         self._lib.kqp_setup(ctypes.byref(self._s), nv, nr, self._J0.ctypes.data, *(a.ctypes.data for a in self._rows),
                             self._mem.ctypes.data, self._imem.ctypes.data)
         self._s.tol = self.tol
         self._s.use_box = int(self.box and nr == 0)
         self._s.box_pause = self.box_pause
         if self.stage_vars > 0:
-            if nv % self.stage_vars:
-                raise KoopmpcError(f"stage_vars = {self.stage_vars} does not divide the {nv} variables")
             stages = nv // self.stage_vars
             self._s.stage_vars = self.stage_vars
             self._s.stage_rows = nr // (stages - 1) if stages > 1 else 0
             self._s.shift_after = self.shift_after
         self._s.max_iter = self._max_iter
-        self._nv, self._nr = nv, nr
-        self._set_bounds(l, u)
-        self._x = np.ctypeslib.as_array((ctypes.c_double * nv).from_address(self._s.x))
-        self._dual = np.zeros(nv + nr)
 
     def _set_bounds(self, l: np.ndarray, u: np.ndarray) -> None:
         self._l = np.ascontiguousarray(np.clip(l, -_INF, _INF), dtype=float)
