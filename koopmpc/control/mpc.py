@@ -238,7 +238,7 @@ class MPC(CvxpyConstraints):
                 raise KoopmpcError(
                     f"u_prev must lie within the input bounds [{self._lower}, {self._upper}], got {u_prev}"
                 )
-        reset_backend = getattr(getattr(self, "backend", None), "reset", None)
+        reset_backend = getattr(self.backend, "reset", None)
         if callable(reset_backend):  # a backend that keeps state between solves starts afresh (kqp)
             reset_backend()
         self._u_prev: np.ndarray | None = u_prev

@@ -355,15 +355,15 @@ def _claims(by_key: Mapping[str, Any], sizes: Sequence[int], ctx: StudyContext) 
 
 # ============================================================================ closed-loop check
 def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, seconds: float = 30.0,
-                      marker_noise_mm: float = 0.1, arm_seed: int | None = None,
+                      marker_noise_mm: float = 0.1, arm_seeds: Sequence[int] | None = None,
                       **controller_options: Any) -> list[dict[str, Any]]:
     """Every model in closed loop on both poses, nominal and mismatched arm, with the same controller settings.
 
     The arm's :func:`~koopmpc.experiments.closed_loop.arm_controller` (the library's
     :class:`~koopmpc.control.KoopmanController` defaults, identical for every model) on the
-    closed-loop study's arms (seed ``arm_seed``, default ``seed + 101`` as in the reproduction,
-    marker noise, 10% lost readings), and the pose study's open-loop LQR plan of the same model
-    on the same arms.
+    closed-loop study's arms (each seed of ``arm_seeds``, default ``seed + 101`` as in the
+    reproduction, marker noise, 10% lost readings), and the pose study's open-loop LQR plan of the
+    same model on the same arms. Each model's noise model is estimated once for all arm seeds.
 
     Returns
     -------
@@ -371,32 +371,39 @@ def closed_loop_check(models: Mapping[str, Any], verify: Any, *, seed: int = 0, 
         One row per (model, arm, pose): steady-state and RMS error (mm) closed and open loop,
         the controller's median time per sample (ms), the arm's seed.
     """
-    arm_seed = seed + ARM_SEED_OFFSET if arm_seed is None else int(arm_seed)
-    nominal = ArmSpec(seed=arm_seed, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
-    mismatched = ArmSpec.mismatched(seed=arm_seed, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
-    rest_y = nominal.rest_markers_mm()
-    poses = choose_poses(verify, seed=seed, rest_y=rest_y)
+    seeds = [seed + ARM_SEED_OFFSET] if arm_seeds is None else [int(a) for a in arm_seeds]
+    noises = {key: noise_model(model, verify) for key, model in models.items()}
     rows = []
-    for key, model in models.items():
-        ctrl = arm_controller(model, noise_model(model, verify), rest_output=rest_y, **controller_options)
-        for arm in (nominal, mismatched):
-            for name, pose in poses.items():
-                closed = run_pose_controller(ctrl, arm, pose, seconds, model_label=key)
-                open_ss: float | None
-                open_rms: float | None
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", NumericalWarning)
-                    try:
-                        opened = run_open_loop_lqr(model, arm, pose, seconds, rest_output=rest_y, model_label=key)
-                        open_ss, open_rms = opened.steady_state_error_mm, opened.rms_error_mm
-                    except KoopmpcError:  # an LQR that cannot be built is reported as missing
-                        open_ss = open_rms = None
-                rows.append({"model": key, "n_lift": int(model.n_lift), "arm": arm.label, "arm_seed": arm_seed,
-                             "pose": name,
-                             "steady_state_mm": closed.steady_state_error_mm, "rms_mm": closed.rms_error_mm,
-                             "step_ms": closed.step_time_ms.get("median"),
-                             "open_loop_steady_state_mm": open_ss, "open_loop_rms_mm": open_rms})
+    for arm_seed in seeds:
+        nominal = ArmSpec(seed=arm_seed, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
+        mismatched = ArmSpec.mismatched(seed=arm_seed, marker_noise_mm=marker_noise_mm, dropout=DEFAULT_DROPOUT)
+        rest_y = nominal.rest_markers_mm()
+        poses = choose_poses(verify, seed=seed, rest_y=rest_y)
+        for key, model in models.items():
+            ctrl = arm_controller(model, noises[key], rest_output=rest_y, **controller_options)
+            for arm in (nominal, mismatched):
+                for name, pose in poses.items():
+                    rows.append({"model": key, "n_lift": int(model.n_lift), "arm": arm.label, "arm_seed": arm_seed,
+                                 "pose": name, **_closed_and_open(ctrl, model, arm, pose, seconds, rest_y, key)})
     return rows
+
+
+def _closed_and_open(ctrl: Any, model: Any, arm: ArmSpec, pose: Any, seconds: float, rest_y: np.ndarray,
+                     key: str) -> dict[str, Any]:
+    """One closed-loop run and the model's open-loop LQR plan on the same arm and pose: errors (mm), step time (ms)."""
+    closed = run_pose_controller(ctrl, arm, pose, seconds, model_label=key)
+    open_ss: float | None
+    open_rms: float | None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NumericalWarning)
+        try:
+            opened = run_open_loop_lqr(model, arm, pose, seconds, rest_output=rest_y, model_label=key)
+            open_ss, open_rms = opened.steady_state_error_mm, opened.rms_error_mm
+        except KoopmpcError:  # an LQR that cannot be built is reported as missing
+            open_ss = open_rms = None
+    return {"steady_state_mm": closed.steady_state_error_mm, "rms_mm": closed.rms_error_mm,
+            "step_ms": closed.step_time_ms.get("median"),
+            "open_loop_steady_state_mm": open_ss, "open_loop_rms_mm": open_rms}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -431,9 +438,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"transfer-matrix error {frequency_response_error(full, model):.3f}", flush=True)
     if not args.no_closed_loop:
         keys = args.closed_loop_models.split(",") if args.closed_loop_models else list(models)
-        arm_seeds = [int(s) for s in args.arm_seeds.split(",") if s] if args.arm_seeds else [None]
-        for row in (r for a in arm_seeds
-                    for r in closed_loop_check({k: models[k] for k in keys}, verify, seed=args.seed, arm_seed=a)):
+        arm_seeds = [int(s) for s in args.arm_seeds.split(",") if s] if args.arm_seeds else None
+        for row in closed_loop_check({k: models[k] for k in keys}, verify, seed=args.seed, arm_seeds=arm_seeds):
             out["closed_loop"].append(row)
             print(f"{row['model']:>12} {row['arm']:>10} {row['arm_seed']:>4} {row['pose']:>9}: closed "
                   f"{row['steady_state_mm']:.2f} / "
