@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from koopmpc import Delays, KoopmanModel
 from koopmpc.control import InputMap, KoopmanController
 from koopmpc.errors import KoopmpcError, NumericalWarning
-from koopmpc.export import CompilerNotFoundError, export_c, find_compiler, load_c
+from koopmpc.export import DEFAULT_CFLAGS, CompilerNotFoundError, export_c, find_compiler, load_c
 
 TOL = 1e-6
 
@@ -92,6 +92,15 @@ def test_linear_system_commands_equal_the_python_controllers(linear):
     du = np.abs(np.diff(np.vstack([[0.0, 0.0], u_c]), axis=0))[:, 0]
     assert du.max() <= 0.3 + 1e-12 and du.max() > 0.3 - 1e-9
     assert max(s.iterations for s in st_c) > 0
+
+
+def test_the_baseline_build_without_runtime_dispatch_gives_the_same_commands(linear):
+    # on x86-64 with GCC and glibc the default build also holds an AVX2/FMA path, picked at load time
+    A0, B0, _, out, lib = linear
+    baseline = load_c(out, cflags=(*DEFAULT_CFLAGS, "-DKOOPMPC_NO_DISPATCH"))
+    (u_c, _), (u_base, st_base) = _linear_run(A0, B0, [lib, baseline])
+    assert np.abs(u_c - u_base).max() < 1e-9
+    assert all(s.success for s in st_base)
 
 
 def test_state_estimate_and_disturbance_equal_the_filters(linear):
@@ -223,7 +232,7 @@ def test_library_builds_as_strict_c99_with_make_and_runs_its_example(linear):
     _, _, _, out, _ = linear
     cc = find_compiler()
     sources = ["kmpc.c", "kqp.c", "kbox.c", "kmpc_data.c", "example_loop.c"]
-    for flags in ([], ["-DKOOPMPC_FLOAT"]):
+    for flags in ([], ["-DKOOPMPC_FLOAT"], ["-DKOOPMPC_NO_DISPATCH"]):
         res = subprocess.run([cc, "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", *flags, *sources, "-lm",
                               "-o", "example"], cwd=out, capture_output=True, text=True)  # fmt: skip
         assert res.returncode == 0, res.stderr

@@ -157,6 +157,10 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
     run_start = np.concatenate([[0], breaks]).astype(int) if copy_dst.size else np.zeros(0, int)
     run_len = np.diff(np.concatenate([run_start, [copy_dst.size]])).astype(int)
     f_contiguous = bool(f_cols.size) and bool(np.all(np.diff(f_cols) == 1))
+    # the unit columns as runs of consecutive rows and columns (one vectorised addition each)
+    h_breaks = np.flatnonzero((np.diff(h_unit_rows) != 1) | (np.diff(h_unit_cols) != 1)) + 1
+    h_run_start = np.concatenate([[0], h_breaks]).astype(int) if h_unit_cols.size else np.zeros(0, int)
+    h_run_len = np.diff(np.concatenate([h_run_start, [h_unit_cols.size]])).astype(int)
 
     # the model's steady-state output for a held input (channels never seen at reset)
     steady = steady_state_gain(A, B, C)
@@ -184,7 +188,7 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "NBASE": (lift["n_delays"] + 1) * p + lift["input_delays"] * mb,
         "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
         "NCOPY": int(copy_dst.size), "NCOPYRUNS": int(run_start.size), "NHCOLS": int(h_cols.size),
-        "NHUNIT": int(h_unit_cols.size),
+        "NHUNIT": int(h_unit_cols.size), "NHUNITRUNS": int(h_run_start.size),
         "NFCOLS": int(f_cols.size), "F_CONTIGUOUS": int(f_contiguous),
         "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc), "QP_BOX": _qp_box(mpc)[0],
         "QP_BOX_PAUSE": _qp_box(mpc)[1],
@@ -197,6 +201,8 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "F_cols": (integer, f_cols), "F_dense": (real, F[np.ix_(dense, f_cols)].T), "G_dense": (real, G[dense].T),
         "H_cols": (integer, h_cols), "H_dense": (real, H[:, h_cols].T),
         "H_unit_cols": (integer, h_unit_cols), "H_unit_rows": (integer, h_unit_rows),
+        "H_run_row": (integer, h_unit_rows[h_run_start]), "H_run_col": (integer, h_unit_cols[h_run_start]),
+        "H_run_len": (integer, h_run_len),
         "K": (real, K.T), "Sinv": (real, Sinv),
         "steady_gain": (real, steady), "rest_output": (real, np.nan_to_num(rest, nan=0.0)),
         "rest_known": (integer, np.isfinite(rest).astype(int)),

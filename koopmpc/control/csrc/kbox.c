@@ -92,7 +92,7 @@ static int factor(kbox_t *s)
             const kqp_real *restrict l0 = L + (size_t)k * nv, *restrict l1 = l0 + nv, *restrict l2 = l1 + nv,
                            *restrict l3 = l2 + nv;
             kqp_real a0 = l0[j], a1 = l1[j], a2 = l2[j], a3 = l3[j];
-            for (i = j; i < f; ++i) lj[i] -= (a0 * l0[i] + a1 * l1[i]) + (a2 * l2[i] + a3 * l3[i]);
+            for (i = j; i < f; ++i) lj[i] = lj[i] - a0 * l0[i] - a1 * l1[i] - a2 * l2[i] - a3 * l3[i];
         }
         for (; k < j; ++k) {
             const kqp_real *restrict lk = L + (size_t)k * nv;
@@ -125,7 +125,7 @@ static void lower_solve(const kbox_t *s, kqp_real *restrict w)
         w[k + 1] = w1;
         w[k + 2] = w2;
         w[k + 3] = w3;
-        for (i = k + 4; i < f; ++i) w[i] -= (l0[i] * w0 + l1[i] * w1) + (l2[i] * w2 + l3[i] * w3);
+        for (i = k + 4; i < f; ++i) w[i] = w[i] - l0[i] * w0 - l1[i] * w1 - l2[i] * w2 - l3[i] * w3;
     }
     for (; k < f; ++k) {
         const kqp_real *restrict lk = s->L + (size_t)k * nv;
@@ -135,22 +135,59 @@ static void lower_solve(const kbox_t *s, kqp_real *restrict w)
     }
 }
 
+/* a' b with four partial sums: the compiler vectorises them (one long chain would need
+ * reassociation, which the library is not built with) */
+static kqp_real dot4(const kqp_real *restrict a, const kqp_real *restrict b, int n)
+{
+    kqp_real acc[4] = {0, 0, 0, 0};
+    int i = 0, k;
+    for (; i + 4 <= n; i += 4)
+        for (k = 0; k < 4; ++k) acc[k] += a[i + k] * b[i + k];
+    acc[0] = (acc[0] + acc[2]) + (acc[1] + acc[3]);
+    for (; i < n; ++i) acc[0] += a[i] * b[i];
+    return acc[0];
+}
+
+/* w = L'^-1 w (first nf entries): the back substitution takes dot products down L's columns, four
+ * columns k - 4 .. k - 1 at a time against the finished w[k:] (whose length is then a multiple of
+ * four: one vector of partial sums per column), then their 4 x 4 triangle */
+static void upper_solve(const kbox_t *s, kqp_real *restrict w)
+{
+    int nv = s->nv, f = s->nf, i, j, k = f;
+    for (; k >= 4; k -= 4) {
+        const kqp_real *restrict l0 = s->L + (size_t)(k - 4) * nv, *restrict l1 = l0 + nv, *restrict l2 = l1 + nv,
+                       *restrict l3 = l2 + nv;
+        kqp_real a0[4] = {0, 0, 0, 0}, a1[4] = {0, 0, 0, 0}, a2[4] = {0, 0, 0, 0}, a3[4] = {0, 0, 0, 0};
+        kqp_real w0, w1, w2, w3;
+        for (i = k; i < f; i += 4)
+            for (j = 0; j < 4; ++j) {
+                a0[j] += l0[i + j] * w[i + j];
+                a1[j] += l1[i + j] * w[i + j];
+                a2[j] += l2[i + j] * w[i + j];
+                a3[j] += l3[i + j] * w[i + j];
+            }
+        w3 = (w[k - 1] - ((a3[0] + a3[2]) + (a3[1] + a3[3]))) / l3[k - 1];
+        w2 = (w[k - 2] - ((a2[0] + a2[2]) + (a2[1] + a2[3])) - l2[k - 1] * w3) / l2[k - 2];
+        w1 = (w[k - 3] - ((a1[0] + a1[2]) + (a1[1] + a1[3])) - l1[k - 2] * w2 - l1[k - 1] * w3) / l1[k - 3];
+        w0 = (w[k - 4] - ((a0[0] + a0[2]) + (a0[1] + a0[3])) - l0[k - 3] * w1 - l0[k - 2] * w2 - l0[k - 1] * w3) /
+             l0[k - 4];
+        w[k - 4] = w0;
+        w[k - 3] = w1;
+        w[k - 2] = w2;
+        w[k - 1] = w3;
+    }
+    for (k = k - 1; k >= 0; --k) { /* the first f mod 4 */
+        const kqp_real *lk = s->L + (size_t)k * nv;
+        w[k] = (w[k] - dot4(lk + k + 1, w + k + 1, f - k - 1)) / lk[k];
+    }
+}
+
 /* w = (L L')^-1 w */
 static void chol_solve(kbox_t *s, kqp_real *restrict w)
 {
     s->work += (long)s->nf * s->nf;
-    int nv = s->nv, i, k;
     lower_solve(s, w);
-    for (k = s->nf - 1; k >= 0; --k) {
-        const kqp_real *restrict lk = s->L + (size_t)k * nv;
-        kqp_real t0 = w[k], t1 = 0;
-        for (i = k + 1; i + 1 < s->nf; i += 2) {
-            t0 -= lk[i] * w[i];
-            t1 -= lk[i + 1] * w[i + 1];
-        }
-        if (i < s->nf) t0 -= lk[i] * w[i];
-        w[k] = (t0 + t1) / lk[k];
-    }
+    upper_solve(s, w);
 }
 
 /* free variable j: its row appended to the factor; 0 if the new pivot is not positive */
@@ -215,7 +252,7 @@ static void update_c(kbox_t *s, const int *list, int n, kqp_real sign)
                        *restrict h2 = H + (size_t)list[k + 2] * nv, *restrict h3 = H + (size_t)list[k + 3] * nv;
         kqp_real a0 = sign * (x[list[k]] - xu[list[k]]), a1 = sign * (x[list[k + 1]] - xu[list[k + 1]]);
         kqp_real a2 = sign * (x[list[k + 2]] - xu[list[k + 2]]), a3 = sign * (x[list[k + 3]] - xu[list[k + 3]]);
-        for (i = 0; i < nv; ++i) c[i] += (a0 * h0[i] + a1 * h1[i]) + (a2 * h2[i] + a3 * h3[i]);
+        for (i = 0; i < nv; ++i) c[i] = c[i] + a0 * h0[i] + a1 * h1[i] + a2 * h2[i] + a3 * h3[i];
     }
     for (; k < n; ++k) {
         const kqp_real *restrict h = H + (size_t)list[k] * nv;
@@ -230,7 +267,7 @@ static int refresh_factor(kbox_t *s)
 {
     int nv = s->nv, f = s->nf, *isfree = s->list, nchg = 0, i, k;
     const int *st = s->state;
-    for (i = 0; i < nv; ++i) isfree[i] = 0;
+    memset(isfree, 0, sizeof(int) * nv);
     for (k = 0; k < f; ++k) isfree[s->freel[k]] = 1;
     for (i = 0; i < nv; ++i) nchg += isfree[i] != !st[i];
     if (nchg == 0) return 1;
@@ -253,32 +290,36 @@ static int refresh_factor(kbox_t *s)
  * the worst first; returns their number */
 static int wrong_multipliers(kbox_t *s)
 {
-    int nv = s->nv, i, j, k = 0, n = 0, nfree = 0, jw = -1;
+    int nv = s->nv, i, j, k = 0, n = 0, nfree = s->nf, jw = -1;
     kqp_real *restrict g = s->xd, worst = s->dual_tol;
     const kqp_real *H = s->H, *x = s->x, *xu = s->xunc;
     const int *st = s->state;
-    int *fl = s->list;
+    const int *fl = s->freel; /* (the factor is up to date: its list is the free set) */
     s->work += (long)nv * s->nf;
-    for (i = 0; i < nv; ++i) {
-        g[i] = s->c[i];
-        if (!st[i]) fl[nfree++] = i;
-    }
+    memcpy(g, s->c, sizeof(kqp_real) * nv);
     for (; k + 4 <= nfree; k += 4) {
         const kqp_real *restrict h0 = H + (size_t)fl[k] * nv, *restrict h1 = H + (size_t)fl[k + 1] * nv,
                        *restrict h2 = H + (size_t)fl[k + 2] * nv, *restrict h3 = H + (size_t)fl[k + 3] * nv;
         kqp_real a0 = x[fl[k]] - xu[fl[k]], a1 = x[fl[k + 1]] - xu[fl[k + 1]];
         kqp_real a2 = x[fl[k + 2]] - xu[fl[k + 2]], a3 = x[fl[k + 3]] - xu[fl[k + 3]];
-        for (i = 0; i < nv; ++i) g[i] += (a0 * h0[i] + a1 * h1[i]) + (a2 * h2[i] + a3 * h3[i]);
+        for (i = 0; i < nv; ++i) g[i] = g[i] + a0 * h0[i] + a1 * h1[i] + a2 * h2[i] + a3 * h3[i];
     }
     for (; k < nfree; ++k) {
         const kqp_real *restrict h = H + (size_t)fl[k] * nv;
         kqp_real a = x[fl[k]] - xu[fl[k]];
         for (i = 0; i < nv; ++i) g[i] += a * h[i];
     }
-    for (j = 0; j < nv; ++j) { /* (the free list is used up: s->list takes the wrong-signed ones) */
+    { /* at a lower bound the multiplier is g, at an upper bound -g, and a free variable has none:
+       * first a branch-free count (vectorised), the list only when some are wrong */
+        kqp_real tol = s->dual_tol;
+        for (j = 0; j < nv; ++j) n += (kqp_real)((st[j] == 1) - (st[j] == 2)) * g[j] < -tol;
+        if (n == 0) return 0;
+        n = 0;
+    }
+    for (j = 0; j < nv; ++j) {
         kqp_real gj;
         if (!st[j]) continue;
-        gj = st[j] == 2 ? -g[j] : g[j]; /* at an upper bound the multiplier is -g */
+        gj = st[j] == 2 ? -g[j] : g[j];
         if (gj < -s->dual_tol) {
             if (-gj > worst) worst = -gj, jw = n;
             s->list[n++] = j;
@@ -292,7 +333,7 @@ static int wrong_multipliers(kbox_t *s)
     return n;
 }
 
-int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub)
+KQP_DISPATCH int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub)
 {
     int nv = s->nv, m = s->stage_vars, i, k, n, iter = 0, projected = 0, freed = 0, fresh = 0;
     kqp_real *x = s->x, *w = s->w;
@@ -303,12 +344,15 @@ int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const k
         s->status = KBOX_ITER_LIMIT;
         return s->status;
     }
-    for (i = 0; i < nv; ++i)
-        if (!(x_unc[i] == x_unc[i]) || !(x_unc[i] < KBOX_INF && x_unc[i] > -KBOX_INF)) {
+    { /* one branch-free pass (vectorised): a NaN fails both comparisons */
+        int bad = 0;
+        for (i = 0; i < nv; ++i) bad |= !(x_unc[i] < KBOX_INF) | !(x_unc[i] > -KBOX_INF);
+        if (bad) {
             s->status = KBOX_NUMERICAL;
             s->has_prev = 0;
             return s->status;
         }
+    }
     memcpy(s->xunc, x_unc, sizeof(kqp_real) * nv);
     if (!s->has_prev || s->n_fixed == 0) { /* nothing fixed before (nor after the move): x_unc, if within the bounds */
         for (i = 0; i < nv; ++i)
@@ -331,17 +375,17 @@ int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const k
         memmove(st, st + m, sizeof(int) * (nv - m));
     }
     /* a feasible start: the fixed ones at their bound (a bound no longer finite frees it), the free ones clipped */
-    for (i = 0, n = 0; i < nv; ++i) {
-        if (st[i] == 1 && lb[i] <= -KBOX_INF) st[i] = 0;
-        if (st[i] == 2 && ub[i] >= KBOX_INF) st[i] = 0;
-        if (st[i] == 1)
-            x[i] = lb[i];
-        else if (st[i] == 2)
-            x[i] = ub[i];
-        else
-            x[i] = x[i] < lb[i] ? lb[i] : (x[i] > ub[i] ? ub[i] : x[i]);
-        s->c[i] = 0;
-        if (st[i]) s->list[n++] = i;
+    memset(s->c, 0, sizeof(kqp_real) * nv);
+    for (i = 0; i < nv; ++i) {
+        int si = st[i];
+        kqp_real xi = x[i] < lb[i] ? lb[i] : (x[i] > ub[i] ? ub[i] : x[i]);
+        si = (si == 1 && lb[i] > -KBOX_INF) ? 1 : ((si == 2 && ub[i] < KBOX_INF) ? 2 : 0);
+        x[i] = si == 1 ? lb[i] : (si == 2 ? ub[i] : xi);
+        st[i] = si;
+    }
+    for (i = 0, n = 0; i < nv; ++i) { /* (branch-free) */
+        s->list[n] = i;
+        n += st[i] != 0;
     }
     /* c = H_{:,A} (x_A - x_unc_A) */
     update_c(s, s->list, n, 1);
@@ -418,17 +462,21 @@ int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real *lb, const k
         }
         n = f + n < nv;
     }
-    { /* the next warm start: moved if that would have fitted this solution better than unmoved */
-        int d_same = 0, d_moved = 0, shift = s->has_prev && m > 0 && m < nv;
+    { /* the next warm start: moved if that would have fitted this solution better than unmoved
+       * (branch-free passes, vectorised) */
+        int d_same = 0, d_moved = 0, shift = s->has_prev && m > 0 && m < nv, bad = 0;
+        const int *pv = s->prev;
         for (i = 0, n = 0; i < nv; ++i) {
-            if (!(x[i] == x[i])) goto numerical;
+            bad |= x[i] != x[i];
             n += st[i] != 0;
-            if (shift) {
-                d_same += st[i] != s->prev[i];
-                d_moved += st[i] != s->prev[i + m < nv ? i + m : i];
-            }
         }
-        if (shift) s->shift_next = d_moved <= d_same;
+        if (bad) goto numerical;
+        if (shift) {
+            for (i = 0; i < nv; ++i) d_same += st[i] != pv[i];
+            for (i = 0; i < nv - m; ++i) d_moved += st[i] != pv[i + m];
+            for (; i < nv; ++i) d_moved += st[i] != pv[i];
+            s->shift_next = d_moved <= d_same;
+        }
         s->d_same = shift ? d_same : nv;
     }
     memcpy(s->prev, st, sizeof(int) * nv);

@@ -116,7 +116,7 @@ static void gemv_acc(kqp_real *restrict y, const kqp_real *restrict X, const kqp
     for (; j + 4 <= ncols; j += 4) {
         const kqp_real *x0 = X + (size_t)j * n, *x1 = x0 + n, *x2 = x1 + n, *x3 = x2 + n;
         kqp_real a0 = a[j], a1 = a[j + 1], a2 = a[j + 2], a3 = a[j + 3];
-        for (i = 0; i < n; ++i) y[i] += (a0 * x0[i] + a1 * x1[i]) + (a2 * x2[i] + a3 * x3[i]);
+        for (i = 0; i < n; ++i) y[i] = y[i] + a0 * x0[i] + a1 * x1[i] + a2 * x2[i] + a3 * x3[i];
     }
     for (; j < ncols; ++j) axpy(y, X + (size_t)j * n, a[j], n);
 }
@@ -413,8 +413,8 @@ static void shift_active_set(kqp_t *s)
     add_all(s, s->list, n);
 }
 
-int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub, const kqp_real *rl,
-                  const kqp_real *ru)
+KQP_DISPATCH int kqp_solve_unc(kqp_t *s, const kqp_real *x_unc, const kqp_real *lb, const kqp_real *ub,
+                               const kqp_real *rl, const kqp_real *ru)
 {
     int nv = s->nv, nc = s->nv + s->nr, iter = 0, i;
     kqp_real *x = s->x;
@@ -575,7 +575,7 @@ limit:
     return s->status;
 }
 
-int kqp_solve(kqp_t *s, const kqp_real *q, const kqp_real *lb, const kqp_real *ub, const kqp_real *rl,
+KQP_DISPATCH int kqp_solve(kqp_t *s, const kqp_real *q, const kqp_real *lb, const kqp_real *ub, const kqp_real *rl,
               const kqp_real *ru)
 {
     int nv = s->nv, i, j;

@@ -11,7 +11,8 @@
 #endif
 #define KMPC_BIG ((kmpc_real)1e30)
 
-static int kmpc_finite(kmpc_real v) { return v == v && v < KMPC_BIG && v > -KMPC_BIG; }
+/* (a NaN fails both comparisons; no branch, so that loops over it vectorise) */
+static int kmpc_finite(kmpc_real v) { return (v < KMPC_BIG) & (v > -KMPC_BIG); }
 
 /* a' b with independent partial sums: the compiler vectorises them (no reassociation of one long
  * chain is needed) and enough of them are in flight to hide the multiply-add latency */
@@ -103,7 +104,7 @@ static void gemv_cols(const kmpc_real *restrict A, int rows, int cols, const kmp
     for (; j + 4 <= cols; j += 4) {
         const kmpc_real *c0 = A + (size_t)j * rows, *c1 = c0 + rows, *c2 = c1 + rows, *c3 = c2 + rows;
         kmpc_real x0 = x[j], x1 = x[j + 1], x2 = x[j + 2], x3 = x[j + 3];
-        for (i = 0; i < rows; ++i) y[i] += (c0[i] * x0 + c1[i] * x1) + (c2[i] * x2 + c3[i] * x3);
+        for (i = 0; i < rows; ++i) y[i] = y[i] + c0[i] * x0 + c1[i] * x1 + c2[i] * x2 + c3[i] * x3;
     }
     for (; j < cols; ++j) {
         const kmpc_real *col = A + (size_t)j * rows;
@@ -143,7 +144,11 @@ static int filter_correct(kmpc_t *c, const kmpc_real *y)
     for (i = 0; i < KMPC_P; ++i) c->w[i] = 0;
     for (j = 0; j < KMPC_NHCOLS; ++j) c->xn[j] = c->x[kmpc_H_cols[j]]; /* xn: scratch here */
     gemv_cols(kmpc_H_dense, KMPC_P, KMPC_NHCOLS, c->xn, c->w);
-    for (j = 0; j < KMPC_NHUNIT; ++j) c->w[kmpc_H_unit_rows[j]] += c->x[kmpc_H_unit_cols[j]];
+    for (j = 0; j < KMPC_NHUNITRUNS; ++j) {
+        kmpc_real *restrict wr = c->w + kmpc_H_run_row[j];
+        const kmpc_real *restrict xr = c->x + kmpc_H_run_col[j];
+        for (i = 0; i < kmpc_H_run_len[j]; ++i) wr[i] += xr[i];
+    }
     for (i = 0; i < KMPC_P; ++i) {
         if (!kmpc_finite(y[i])) {
             e[i] = 0;
@@ -359,11 +364,14 @@ static int step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, const kmp
     kmpc_real um[KMPC_MB], yt[KMPC_P];
     if (!c->started) return c->status.code = KMPC_ERR_NOT_RESET;
     if (Y_ref) y_ref = Y_ref;
-    for (j = 0; j < rows; ++j)
-        if (!kmpc_finite(y_ref[j])) {
+    {
+        int ok = 1;
+        for (j = 0; j < rows; ++j) ok &= kmpc_finite(y_ref[j]);
+        if (!ok) {
             if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
             return c->status.code = KMPC_ERR_ARGUMENT;
         }
+    }
     /* 1. filter: predict with the command held since the last sample (with valve play: the duty the
      * valves hold, which is also the MPC's previous input), correct with y */
     {
@@ -372,9 +380,9 @@ static int step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, const kmp
     }
     if (filter_correct(c, y) < 0) return c->status.code = KMPC_ERR_NUMERICAL;
     {
-        int bad = 0; /* one branch-free pass (vectorised) over the state */
-        for (j = 0; j < KMPC_NA; ++j) bad |= !(c->x[j] < KMPC_BIG && c->x[j] > -KMPC_BIG);
-        if (bad) {
+        int ok = 1; /* one branch-free pass (vectorised) over the state */
+        for (j = 0; j < KMPC_NA; ++j) ok &= kmpc_finite(c->x[j]);
+        if (!ok) {
             if (c->has_u_prev) memcpy(u_out, c->u_prev, sizeof(c->u_prev));
             return c->status.code = KMPC_ERR_NUMERICAL;
         }
@@ -419,12 +427,12 @@ static int step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, const kmp
     return c->status.code = code;
 }
 
-int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *u_out)
+KQP_DISPATCH int kmpc_step(kmpc_t *c, const kmpc_real *y, const kmpc_real *y_ref, kmpc_real *u_out)
 {
     return step(c, y, y_ref, NULL, u_out);
 }
 
-int kmpc_step_preview(kmpc_t *c, const kmpc_real *y, const kmpc_real *Y_ref, kmpc_real *u_out)
+KQP_DISPATCH int kmpc_step_preview(kmpc_t *c, const kmpc_real *y, const kmpc_real *Y_ref, kmpc_real *u_out)
 {
 #if KMPC_PREVIEW
     return step(c, y, NULL, Y_ref, u_out);
