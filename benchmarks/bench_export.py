@@ -34,10 +34,12 @@ are replayed to the Python controller with the ``kqp`` backend and to the C libr
 ``kmpc_step`` timed in C, ``CLOCK_MONOTONIC``; the C replay is repeated ``passes`` times from
 the same reset, 20 (``--quick``: 3), and a step's time is its minimum over the passes, which
 filters out the machine's other jobs; ``median_us_one_pass`` is the first pass's median): double
-with the shipped Makefile's flags (``-O3``, portable), double with ``-march=native`` and float
-(portable). ``max_du_*`` are the largest command differences from the default Python controller; ``memory_bytes`` the C
-library's constant data plus its workspace struct (all of its memory); ``ratio`` a method's
-median over the default Python controller's in the same run.
+with the shipped Makefile's flags (``-O3``, portable; on x86-64 with GCC and glibc it also holds an
+AVX2/FMA path that the loader picks on CPUs that have it), the same built for the x86-64 baseline
+alone (``-DKOOPMPC_NO_DISPATCH``: SSE2), double with ``-march=native`` and float (portable).
+``max_du_*`` are the largest command differences from the default Python controller;
+``memory_bytes`` the C library's constant data plus its workspace struct (all of its memory);
+``ratio`` a method's median over the default Python controller's in the same run.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_export.py [--quick]`` (or ``python -m benchmarks --only export``).
 """
@@ -75,6 +77,7 @@ U_START = (0.5, 0.5, 0.5)
 #: the C builds measured: label -> (float build, compiler flags or None for load_c's default)
 C_BUILDS = {
     "C library (double)": (False, None),
+    "C library (double, baseline x86-64 only)": (False, "baseline"),
     "C library (double, -march=native)": (False, "native"),
     "C library (float)": (True, None),
 }
@@ -266,7 +269,7 @@ def run(quick: bool = False) -> list[dict]:
     models fitted on 4 minutes of simulated data instead of 30 (a smoke test: other models)."""
     from koopmpc.control.kqp import KQPSolver
     from koopmpc.control.qp import DAQPSolver
-    from koopmpc.export import NATIVE_CFLAGS, export_c, load_c
+    from koopmpc.export import DEFAULT_CFLAGS, NATIVE_CFLAGS, export_c, load_c
 
     steps = 100 if quick else 300
     passes = 3 if quick else 20
@@ -281,8 +284,8 @@ def run(quick: bool = False) -> list[dict]:
             py = case.controller(**options)
             py_kqp = case.controller(solver="kqp", solver_options={"stage_vars": 3}, **options)
             out = export_c(py, tmp / case.name.replace(" ", "_").replace("=", ""))
-            libs = {label: load_c(out, float_build=fb, cflags=NATIVE_CFLAGS if fl == "native" else None)
-                    for label, (fb, fl) in C_BUILDS.items()}  # fmt: skip
+            flags = {"native": NATIVE_CFLAGS, "baseline": (*DEFAULT_CFLAGS, "-DKOOPMPC_NO_DISPATCH"), None: None}
+            libs = {label: load_c(out, float_build=fb, cflags=flags[fl]) for label, (fb, fl) in C_BUILDS.items()}
             for schedule in TARGETS:
                 loop = closed_loop(case, py, schedule, steps)
                 U_kqp, t_kqp, it_kqp = _replay_python(py_kqp, loop)

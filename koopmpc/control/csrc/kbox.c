@@ -240,25 +240,43 @@ static void chol_delete(kbox_t *s, int p)
     s->nf = f;
 }
 
-/* c += sign * H[:, j] (x_j - x_unc_j) over the listed variables, four columns per pass over c */
-static void update_c(kbox_t *s, const int *list, int n, kqp_real sign)
+/* y += H[:, list] a (n columns): eight columns per pass over y (y loaded and stored once per eight;
+ * each entry one chain of multiply-adds, fused where the target has FMA), then four, then one */
+static void add_columns(kqp_real *restrict y, const kqp_real *H, int nv, const int *list, const kqp_real *a, int n)
 {
-    int nv = s->nv, i, k = 0;
-    kqp_real *restrict c = s->c;
-    const kqp_real *H = s->H, *x = s->x, *xu = s->xunc;
-    s->work += (long)n * nv;
+    int i, k = 0;
+    for (; k + 8 <= n; k += 8) {
+        const kqp_real *restrict h0 = H + (size_t)list[k] * nv, *restrict h1 = H + (size_t)list[k + 1] * nv,
+                       *restrict h2 = H + (size_t)list[k + 2] * nv, *restrict h3 = H + (size_t)list[k + 3] * nv,
+                       *restrict h4 = H + (size_t)list[k + 4] * nv, *restrict h5 = H + (size_t)list[k + 5] * nv,
+                       *restrict h6 = H + (size_t)list[k + 6] * nv, *restrict h7 = H + (size_t)list[k + 7] * nv;
+        kqp_real a0 = a[k], a1 = a[k + 1], a2 = a[k + 2], a3 = a[k + 3];
+        kqp_real a4 = a[k + 4], a5 = a[k + 5], a6 = a[k + 6], a7 = a[k + 7];
+        for (i = 0; i < nv; ++i)
+            y[i] = y[i] + a0 * h0[i] + a1 * h1[i] + a2 * h2[i] + a3 * h3[i] + a4 * h4[i] + a5 * h5[i] +
+                   a6 * h6[i] + a7 * h7[i];
+    }
     for (; k + 4 <= n; k += 4) {
         const kqp_real *restrict h0 = H + (size_t)list[k] * nv, *restrict h1 = H + (size_t)list[k + 1] * nv,
                        *restrict h2 = H + (size_t)list[k + 2] * nv, *restrict h3 = H + (size_t)list[k + 3] * nv;
-        kqp_real a0 = sign * (x[list[k]] - xu[list[k]]), a1 = sign * (x[list[k + 1]] - xu[list[k + 1]]);
-        kqp_real a2 = sign * (x[list[k + 2]] - xu[list[k + 2]]), a3 = sign * (x[list[k + 3]] - xu[list[k + 3]]);
-        for (i = 0; i < nv; ++i) c[i] = c[i] + a0 * h0[i] + a1 * h1[i] + a2 * h2[i] + a3 * h3[i];
+        kqp_real a0 = a[k], a1 = a[k + 1], a2 = a[k + 2], a3 = a[k + 3];
+        for (i = 0; i < nv; ++i) y[i] = y[i] + a0 * h0[i] + a1 * h1[i] + a2 * h2[i] + a3 * h3[i];
     }
     for (; k < n; ++k) {
         const kqp_real *restrict h = H + (size_t)list[k] * nv;
-        kqp_real a = sign * (x[list[k]] - xu[list[k]]);
-        for (i = 0; i < nv; ++i) c[i] += a * h[i];
+        kqp_real ak = a[k];
+        for (i = 0; i < nv; ++i) y[i] += ak * h[i];
     }
+}
+
+/* c += sign * H[:, j] (x_j - x_unc_j) over the listed variables */
+static void update_c(kbox_t *s, const int *list, int n, kqp_real sign)
+{
+    int k;
+    kqp_real *a = s->v; /* (scratch: no factor update is under way) */
+    s->work += (long)n * s->nv;
+    for (k = 0; k < n; ++k) a[k] = sign * (s->x[list[k]] - s->xunc[list[k]]);
+    add_columns(s->c, s->H, s->nv, list, a, n);
 }
 
 /* the free set's factor for the states in s->state: the kept one with the variables that changed
@@ -290,25 +308,15 @@ static int refresh_factor(kbox_t *s)
  * the worst first; returns their number */
 static int wrong_multipliers(kbox_t *s)
 {
-    int nv = s->nv, i, j, k = 0, n = 0, nfree = s->nf, jw = -1;
-    kqp_real *restrict g = s->xd, worst = s->dual_tol;
+    int nv = s->nv, j, k, n = 0, nfree = s->nf, jw = -1;
+    kqp_real *restrict g = s->xd, *a = s->v, worst = s->dual_tol;
     const kqp_real *H = s->H, *x = s->x, *xu = s->xunc;
     const int *st = s->state;
     const int *fl = s->freel; /* (the factor is up to date: its list is the free set) */
     s->work += (long)nv * s->nf;
     memcpy(g, s->c, sizeof(kqp_real) * nv);
-    for (; k + 4 <= nfree; k += 4) {
-        const kqp_real *restrict h0 = H + (size_t)fl[k] * nv, *restrict h1 = H + (size_t)fl[k + 1] * nv,
-                       *restrict h2 = H + (size_t)fl[k + 2] * nv, *restrict h3 = H + (size_t)fl[k + 3] * nv;
-        kqp_real a0 = x[fl[k]] - xu[fl[k]], a1 = x[fl[k + 1]] - xu[fl[k + 1]];
-        kqp_real a2 = x[fl[k + 2]] - xu[fl[k + 2]], a3 = x[fl[k + 3]] - xu[fl[k + 3]];
-        for (i = 0; i < nv; ++i) g[i] = g[i] + a0 * h0[i] + a1 * h1[i] + a2 * h2[i] + a3 * h3[i];
-    }
-    for (; k < nfree; ++k) {
-        const kqp_real *restrict h = H + (size_t)fl[k] * nv;
-        kqp_real a = x[fl[k]] - xu[fl[k]];
-        for (i = 0; i < nv; ++i) g[i] += a * h[i];
-    }
+    for (k = 0; k < nfree; ++k) a[k] = x[fl[k]] - xu[fl[k]];
+    add_columns(g, H, nv, fl, a, nfree);
     { /* at a lower bound the multiplier is g, at an upper bound -g, and a free variable has none:
        * first a branch-free count (vectorised), the list only when some are wrong */
         kqp_real tol = s->dual_tol;
