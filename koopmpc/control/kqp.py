@@ -39,8 +39,8 @@ class _KBOX(ctypes.Structure):
     _fields_ = [
         *[(name, ctypes.c_int) for name in ("nv", "max_iter", "stage_vars", "block_steps")],
         ("dual_tol", ctypes.c_double),
-        *[(name, ctypes.c_void_p) for name in ("H", "L", "x", "c", "w", "v", "xd", "xunc", "state", "freel", "list",
-                                               "order", "prev")],
+        *[(name, ctypes.c_void_p) for name in ("H", "L", "x", "c", "w", "v", "xd", "xunc", "dinv", "state", "freel",
+                                               "list", "order", "prev")],
         *[(name, ctypes.c_int) for name in ("nf", "has_prev", "shift_next", "status", "iterations", "n_fixed",
                                              "d_same")],
         ("work", ctypes.c_long),

@@ -32,6 +32,7 @@ void kbox_setup(kbox_t *s, int nv, const kqp_real *J0, kqp_real *mem, int *imem)
     s->v = s->w + nv;
     s->xd = s->v + nv;
     s->xunc = s->xd + nv;
+    s->dinv = s->xunc + nv;
     s->state = imem;
     s->freel = imem + nv;
     s->list = imem + 2 * nv;
@@ -62,7 +63,10 @@ void kbox_setup(kbox_t *s, int nv, const kqp_real *J0, kqp_real *mem, int *imem)
             s->H[i + (size_t)j * nv] = s->H[j + (size_t)i * nv] = t;
         }
     /* the factor of the full free set is L itself */
-    for (i = 0; i < nv; ++i) s->freel[i] = i;
+    for (i = 0; i < nv; ++i) {
+        s->freel[i] = i;
+        s->dinv[i] = 1 / s->L[i + (size_t)i * nv];
+    }
     s->nf = nv;
     s->has_prev = 0;
     s->status = 0;
@@ -104,6 +108,7 @@ static int factor(kbox_t *s)
         d = KBOX_SQRT(d);
         lj[j] = d;
         d = 1 / d;
+        s->dinv[j] = d;
         for (i = j + 1; i < f; ++i) lj[i] *= d;
     }
     return 1;
@@ -114,13 +119,14 @@ static int factor(kbox_t *s)
 static void lower_solve(const kbox_t *s, kqp_real *restrict w)
 {
     int nv = s->nv, f = s->nf, i, k = 0;
+    const kqp_real *di = s->dinv;
     for (; k + 4 <= f; k += 4) {
         const kqp_real *restrict l0 = s->L + (size_t)k * nv, *restrict l1 = l0 + nv, *restrict l2 = l1 + nv,
                        *restrict l3 = l2 + nv;
-        kqp_real w0 = w[k] / l0[k], w1, w2, w3;
-        w1 = (w[k + 1] - l0[k + 1] * w0) / l1[k + 1];
-        w2 = (w[k + 2] - l0[k + 2] * w0 - l1[k + 2] * w1) / l2[k + 2];
-        w3 = (w[k + 3] - l0[k + 3] * w0 - l1[k + 3] * w1 - l2[k + 3] * w2) / l3[k + 3];
+        kqp_real w0 = w[k] * di[k], w1, w2, w3;
+        w1 = (w[k + 1] - l0[k + 1] * w0) * di[k + 1];
+        w2 = (w[k + 2] - l0[k + 2] * w0 - l1[k + 2] * w1) * di[k + 2];
+        w3 = (w[k + 3] - l0[k + 3] * w0 - l1[k + 3] * w1 - l2[k + 3] * w2) * di[k + 3];
         w[k] = w0;
         w[k + 1] = w1;
         w[k + 2] = w2;
@@ -129,7 +135,7 @@ static void lower_solve(const kbox_t *s, kqp_real *restrict w)
     }
     for (; k < f; ++k) {
         const kqp_real *restrict lk = s->L + (size_t)k * nv;
-        kqp_real wk = w[k] / lk[k];
+        kqp_real wk = w[k] * di[k];
         w[k] = wk;
         for (i = k + 1; i < f; ++i) w[i] -= lk[i] * wk;
     }
@@ -154,6 +160,7 @@ static kqp_real dot4(const kqp_real *restrict a, const kqp_real *restrict b, int
 static void upper_solve(const kbox_t *s, kqp_real *restrict w)
 {
     int nv = s->nv, f = s->nf, i, j, k = f;
+    const kqp_real *di = s->dinv;
     for (; k >= 4; k -= 4) {
         const kqp_real *restrict l0 = s->L + (size_t)(k - 4) * nv, *restrict l1 = l0 + nv, *restrict l2 = l1 + nv,
                        *restrict l3 = l2 + nv;
@@ -166,11 +173,11 @@ static void upper_solve(const kbox_t *s, kqp_real *restrict w)
                 a2[j] += l2[i + j] * w[i + j];
                 a3[j] += l3[i + j] * w[i + j];
             }
-        w3 = (w[k - 1] - ((a3[0] + a3[2]) + (a3[1] + a3[3]))) / l3[k - 1];
-        w2 = (w[k - 2] - ((a2[0] + a2[2]) + (a2[1] + a2[3])) - l2[k - 1] * w3) / l2[k - 2];
-        w1 = (w[k - 3] - ((a1[0] + a1[2]) + (a1[1] + a1[3])) - l1[k - 2] * w2 - l1[k - 1] * w3) / l1[k - 3];
-        w0 = (w[k - 4] - ((a0[0] + a0[2]) + (a0[1] + a0[3])) - l0[k - 3] * w1 - l0[k - 2] * w2 - l0[k - 1] * w3) /
-             l0[k - 4];
+        w3 = (w[k - 1] - ((a3[0] + a3[2]) + (a3[1] + a3[3]))) * di[k - 1];
+        w2 = (w[k - 2] - ((a2[0] + a2[2]) + (a2[1] + a2[3])) - l2[k - 1] * w3) * di[k - 2];
+        w1 = (w[k - 3] - ((a1[0] + a1[2]) + (a1[1] + a1[3])) - l1[k - 2] * w2 - l1[k - 1] * w3) * di[k - 3];
+        w0 = (w[k - 4] - ((a0[0] + a0[2]) + (a0[1] + a0[3])) - l0[k - 3] * w1 - l0[k - 2] * w2 - l0[k - 1] * w3) *
+             di[k - 4];
         w[k - 4] = w0;
         w[k - 3] = w1;
         w[k - 2] = w2;
@@ -178,7 +185,7 @@ static void upper_solve(const kbox_t *s, kqp_real *restrict w)
     }
     for (k = k - 1; k >= 0; --k) { /* the first f mod 4 */
         const kqp_real *lk = s->L + (size_t)k * nv;
-        w[k] = (w[k] - dot4(lk + k + 1, w + k + 1, f - k - 1)) / lk[k];
+        w[k] = (w[k] - dot4(lk + k + 1, w + k + 1, f - k - 1)) * di[k];
     }
 }
 
@@ -205,7 +212,9 @@ static int chol_append(kbox_t *s, int j)
         L[f + (size_t)k * nv] = w[k];
     }
     if (!(d > KBOX_PIVOT * hj[j])) return 0;
-    L[f + (size_t)f * nv] = KBOX_SQRT(d);
+    d = KBOX_SQRT(d);
+    L[f + (size_t)f * nv] = d;
+    s->dinv[f] = 1 / d;
     s->freel[f] = j;
     s->nf = f + 1;
     return 1;
@@ -225,12 +234,16 @@ static void chol_delete(kbox_t *s, int p)
     }
     for (k = p + 1; k < f; ++k) /* the columns after p: one column left, one row up */
         memmove(L + (size_t)(k - 1) * nv + (k - 1), L + (size_t)k * nv + k, sizeof(kqp_real) * (f - k));
-    for (k = p; k < f - 1; ++k) s->freel[k] = s->freel[k + 1];
+    for (k = p; k < f - 1; ++k) {
+        s->freel[k] = s->freel[k + 1];
+        s->dinv[k] = s->dinv[k + 1];
+    }
     f -= 1;
-    for (k = p; k < f; ++k) {
+    for (k = p; k < f; ++k) { /* (one division per rotation: 1 / lkk is kept) */
         kqp_real *restrict lk = L + (size_t)k * nv, lkk = lk[k], r = KBOX_SQRT(lkk * lkk + v[k] * v[k]);
-        kqp_real cs = r / lkk, sn = v[k] / lkk, ic = 1 / cs;
+        kqp_real ir = 1 / r, cs = r * s->dinv[k], sn = v[k] * s->dinv[k], ic = lkk * ir;
         lk[k] = r;
+        s->dinv[k] = ir;
         for (i = k + 1; i < f; ++i) {
             kqp_real li = (lk[i] + sn * v[i]) * ic;
             lk[i] = li;

@@ -55,7 +55,7 @@ typedef double kqp_real;
 #define KBOX_ITER_LIMIT (-4)
 #define KBOX_NUMERICAL (-8)
 
-#define KBOX_MEM_REALS(nv) (2 * (size_t)(nv) * (nv) + 6 * (size_t)(nv))
+#define KBOX_MEM_REALS(nv) (2 * (size_t)(nv) * (nv) + 7 * (size_t)(nv))
 #define KBOX_MEM_INTS(nv) (5 * (size_t)(nv))
 
 typedef struct {
@@ -68,6 +68,7 @@ typedef struct {
     kqp_real *H;         /* (nv, nv) column-major, formed at setup */
     kqp_real *L;         /* (nv, nv) column-major: Cholesky factor of H_FF, variables in the order of freel */
     kqp_real *x, *c, *w, *v, *xd, *xunc;
+    kqp_real *dinv;      /* (nv) 1 / L_kk: the triangular solves multiply (a division's latency is 3-4x) */
     int *state;          /* (nv) 0 free, 1 at lower bound, 2 at upper bound */
     int *freel;          /* (nv) free variables in factor order */
     int *list;           /* (nv) scratch */
