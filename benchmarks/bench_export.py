@@ -39,7 +39,9 @@ AVX2/FMA path that the loader picks on CPUs that have it), the same built for th
 alone (``-DKOOPMPC_NO_DISPATCH``: SSE2), double with ``-march=native`` and float (portable).
 ``max_du_*`` are the largest command differences from the default Python controller;
 ``memory_bytes`` the C library's constant data plus its workspace struct (all of its memory);
-``ratio`` a method's median over the default Python controller's in the same run.
+``ratio`` a method's median over the default Python controller's in the same run; ``clock_ghz``
+the core clock around the C replays (``CController.clock_ghz``): this machine's moves between runs
+(2.3-3.05 GHz seen), and every time with it.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_export.py [--quick]`` (or ``python -m benchmarks --only export``).
 """
@@ -304,8 +306,11 @@ def run(quick: bool = False) -> list[dict]:
                 rows.append({**base, "method": "Python KoopmanController (kqp)", **_stats(t_kqp),
                              "iterations": float(np.mean(it_kqp)), "max_du": float(np.abs(U_kqp - loop["u"]).max())})
                 for label, c in libs.items():
+                    ghz = c.clock_ghz()
                     U_c, t_c, codes, t_one = c_replays(c, loop, passes)
+                    ghz = 0.5 * (ghz + c.clock_ghz())  # (the clock before and after the replays)
                     rows.append({**base, "method": label, **_stats(t_c), "max_us": 1e6 * float(t_c[1:].max()),
+                                 "clock_ghz": ghz,
                                  "median_us_one_pass": 1e6 * float(np.median(t_one[1:])), "passes": passes,
                                  "fallbacks": int(np.sum(codes != 0)), "max_du": float(np.abs(U_c - loop["u"]).max()),
                                  "memory_bytes": c.static_memory_bytes, "data_bytes": c.data_bytes,

@@ -103,6 +103,13 @@ def test_the_baseline_build_without_runtime_dispatch_gives_the_same_commands(lin
     assert all(s.success for s in st_base)
 
 
+def test_clock_probe_reads_a_plausible_clock_and_checks_its_argument(linear):
+    *_, lib = linear
+    assert 0.2 < lib.clock_ghz(2_000_000) < 10.0  # GHz: any core this runs on
+    with pytest.raises(KoopmpcError, match="n must be a positive"):
+        lib.clock_ghz(0)
+
+
 def test_state_estimate_and_disturbance_equal_the_filters(linear):
     A0, B0, model, _, lib = linear
     py = _linear_controller(model)

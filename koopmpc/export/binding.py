@@ -117,6 +117,8 @@ class CController:
         lib.kmpc_state.argtypes = [ptr]
         lib.kmpc_state.restype = ptr
         lib.kmpc_replay.argtypes = [ptr, ptr, ptr, ctypes.c_int, ptr, ptr, ptr]
+        lib.kmpc_clock_ghz.argtypes = [ctypes.c_long]
+        lib.kmpc_clock_ghz.restype = ctypes.c_double
         self.workspace_bytes = int(lib.kmpc_workspace_bytes())
         self.data_bytes = int(lib.kmpc_data_bytes())
         self._ws = np.zeros(self.workspace_bytes // 8 + 8)  # 8-byte aligned
@@ -235,6 +237,14 @@ class CController:
         self._lib.kmpc_replay(self._c, Y.ctypes.data, R.ctypes.data, T, U.ctypes.data, ns.ctypes.data,
                               codes.ctypes.data)
         return U.astype(float), ns * 1e-9, codes
+
+    def clock_ghz(self, n: int = 10_000_000) -> float:
+        """The core clock now, GHz: ``n`` dependent 64-bit integer multiplies timed in C (3 cycles each on
+        current x86-64 and Arm cores; about 10 ms at the default ``n``), for reading step times taken on a
+        machine whose clock moves."""
+        if int(n) < 1:
+            raise KoopmpcError(f"n must be a positive number of multiplies, got {n!r}")
+        return float(self._lib.kmpc_clock_ghz(int(n)))
 
     @property
     def static_memory_bytes(self) -> int:
