@@ -157,6 +157,7 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
     run_start = np.concatenate([[0], breaks]).astype(int) if copy_dst.size else np.zeros(0, int)
     run_len = np.diff(np.concatenate([run_start, [copy_dst.size]])).astype(int)
     f_contiguous = bool(f_cols.size) and bool(np.all(np.diff(f_cols) == 1))
+    h_contiguous = bool(h_cols.size) and bool(np.all(np.diff(h_cols) == 1))
     # the unit columns as runs of consecutive rows and columns (one vectorised addition each)
     h_breaks = np.flatnonzero((np.diff(h_unit_rows) != 1) | (np.diff(h_unit_cols) != 1)) + 1
     h_run_start = np.concatenate([[0], h_breaks]).astype(int) if h_unit_cols.size else np.zeros(0, int)
@@ -188,6 +189,7 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
         "NBASE": (lift["n_delays"] + 1) * p + lift["input_delays"] * mb,
         "PROJECTED": int(lift["projection"] is not None), "NDENSE": int(dense.size),
         "NCOPY": int(copy_dst.size), "NCOPYRUNS": int(run_start.size), "NHCOLS": int(h_cols.size),
+        "H_CONTIGUOUS": int(h_contiguous),
         "NHUNIT": int(h_unit_cols.size), "NHUNITRUNS": int(h_run_start.size),
         "NFCOLS": int(f_cols.size), "F_CONTIGUOUS": int(f_contiguous),
         "DIST": 1 if kind == "output" else 0, "SHIFT_AFTER": _shift_after(mpc), "QP_BOX": _qp_box(mpc)[0],

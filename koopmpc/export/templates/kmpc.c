@@ -137,53 +137,58 @@ static void filter_predict(kmpc_t *c, const kmpc_real *um)
  * costs the full update plus a k x k Cholesky factorisation. Returns 0, or -1 if T_ll is not definite. */
 static int filter_correct(kmpc_t *c, const kmpc_real *y)
 {
-    int i, j, k, ns = 0, nl = 0;
+    int i, j, k, nl = 0;
     kmpc_real *e = c->e;
     /* e = y - H x: the dense columns of H, then its unit columns as additions (the disturbance, a
      * delay model's C = [I 0]) */
     for (i = 0; i < KMPC_P; ++i) c->w[i] = 0;
+#if KMPC_H_CONTIGUOUS /* the dense columns: one range of x */
+    gemv_cols(kmpc_H_dense, KMPC_P, KMPC_NHCOLS, c->x + kmpc_H_cols[0], c->w);
+#else
     for (j = 0; j < KMPC_NHCOLS; ++j) c->xn[j] = c->x[kmpc_H_cols[j]]; /* xn: scratch here */
     gemv_cols(kmpc_H_dense, KMPC_P, KMPC_NHCOLS, c->xn, c->w);
+#endif
     for (j = 0; j < KMPC_NHUNITRUNS; ++j) {
         kmpc_real *restrict wr = c->w + kmpc_H_run_row[j];
         const kmpc_real *restrict xr = c->x + kmpc_H_run_col[j];
         for (i = 0; i < kmpc_H_run_len[j]; ++i) wr[i] += xr[i];
     }
-    for (i = 0; i < KMPC_P; ++i) {
-        if (!kmpc_finite(y[i])) {
-            e[i] = 0;
-            c->seen[KMPC_P - 1 - nl++] = i; /* lost entries, from the end */
-            continue;
-        }
-        e[i] = y[i] - c->w[i];
-        ++ns;
+    for (i = 0; i < KMPC_P; ++i) { /* (branch-free: lost readings come at random, and a branch on them mispredicts) */
+        int ok = kmpc_finite(y[i]);
+        e[i] = ok ? y[i] - c->w[i] : 0;
+        c->seen[KMPC_P - 1 - nl] = i; /* lost entries, from the end */
+        nl += !ok;
     }
-    c->status.n_seen = ns;
-    if (ns == 0) return 0;
+    c->status.n_seen = KMPC_P - nl;
+    if (nl == KMPC_P) return 0;
     if (nl) {
         const int *lost = c->seen + KMPC_P - nl;
-        kmpc_real *L = c->Ls, *g = c->w;
+        kmpc_real *L = c->Ls, *g = c->w, rd[KMPC_P]; /* rd: 1 / L_jj (one division per pivot) */
         for (i = 0; i < nl; ++i) g[i] = dot(kmpc_Sinv + (size_t)lost[i] * KMPC_P, e, KMPC_P);
-        for (i = 0; i < nl; ++i) /* Cholesky of T_ll, then v = T_ll^-1 g */
-            for (j = 0; j <= i; ++j) {
-                kmpc_real t = kmpc_Sinv[lost[i] * KMPC_P + lost[j]];
-                for (k = 0; k < j; ++k) t -= L[i * KMPC_P + k] * L[j * KMPC_P + k];
-                if (i == j) {
-                    if (!(t > 0)) return -1;
-                    L[i * KMPC_P + i] = KMPC_SQRT(t);
-                } else {
-                    L[i * KMPC_P + j] = t / L[j * KMPC_P + j];
-                }
+        for (i = 0; i < nl; ++i) { /* Cholesky of T_ll (rows of L), then v = T_ll^-1 g */
+            const kmpc_real *si = kmpc_Sinv + (size_t)lost[i] * KMPC_P;
+            kmpc_real *li = L + (size_t)i * KMPC_P, t;
+            for (j = 0; j < i; ++j) {
+                const kmpc_real *lj = L + (size_t)j * KMPC_P;
+                t = si[lost[j]];
+                for (k = 0; k < j; ++k) t -= li[k] * lj[k];
+                li[j] = t * rd[j];
             }
+            t = si[lost[i]];
+            for (k = 0; k < i; ++k) t -= li[k] * li[k];
+            if (!(t > 0)) return -1;
+            li[i] = KMPC_SQRT(t);
+            rd[i] = 1 / li[i];
+        }
         for (i = 0; i < nl; ++i) {
             kmpc_real t = g[i];
             for (k = 0; k < i; ++k) t -= L[i * KMPC_P + k] * g[k];
-            g[i] = t / L[i * KMPC_P + i];
+            g[i] = t * rd[i];
         }
         for (i = nl - 1; i >= 0; --i) {
             kmpc_real t = g[i];
             for (k = i + 1; k < nl; ++k) t -= L[k * KMPC_P + i] * g[k];
-            g[i] = t / L[i * KMPC_P + i];
+            g[i] = t * rd[i];
         }
         for (i = 0; i < nl; ++i) e[lost[i]] = -g[i];
     }
