@@ -23,14 +23,14 @@ int kmpc_replay(kmpc_t *c, const kmpc_real *Y, const kmpc_real *Yref, int T, kmp
  * host) makes every time above move with it. */
 double kmpc_clock_ghz(long n)
 {
-    volatile unsigned long long seed = 0x9E3779B97F4A7C15ull;
+    volatile unsigned long long k = 0x9E3779B97F4A7C15ull | 1;
     volatile unsigned long long sink;
-    unsigned long long x = seed, k = seed | 1;
+    unsigned long long x = k;
     struct timespec t0, t1;
     long i;
     double ns;
     clock_gettime(CLOCK_MONOTONIC, &t0);
-    for (i = 0; i < n; ++i) x *= k;
+    for (i = 0; i < n; ++i) x *= k; /* (k read each time: the compiler cannot fold multiplies into powers of k) */
     clock_gettime(CLOCK_MONOTONIC, &t1);
     sink = x;
     (void)sink;
