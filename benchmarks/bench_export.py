@@ -40,8 +40,8 @@ alone (``-DKOOPMPC_NO_DISPATCH``: SSE2), double with ``-march=native`` and float
 ``max_du_*`` are the largest command differences from the default Python controller;
 ``memory_bytes`` the C library's constant data plus its workspace struct (all of its memory);
 ``ratio`` a method's median over the default Python controller's in the same run; ``clock_ghz``
-the core clock around the C replays (``CController.clock_ghz``): this machine's moves between runs
-(2.3-3.05 GHz seen), and every time with it.
+the core clock estimated before each C pass (``CController.clock_ghz``): this machine's moves
+(2.3-3.05 GHz seen in one session), and every time with it. The C builds take turns pass by pass.
 
 Run: ``PYTHONPATH=. python benchmarks/bench_export.py [--quick]`` (or ``python -m benchmarks --only export``).
 """
@@ -248,22 +248,28 @@ def _stats(t: np.ndarray) -> dict:
     return {"median_us": 1e6 * float(np.median(t[1:])), "p95_us": 1e6 * float(np.percentile(t[1:], 95))}
 
 
-def c_replays(c: Any, loop: dict, passes: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The closed loop's measurements replayed ``passes`` times to the C library ``c``, each pass from the same
-    reset: commands and codes (identical in every pass: checked), each step's minimum time over the passes (the
-    step's cost with the machine's other jobs filtered out) and the first pass's times."""
-    best = one = U = codes = None
+def c_replays(libs: dict[str, Any], loop: dict, passes: int) -> dict[str, tuple]:
+    """The closed loop's measurements replayed ``passes`` times to each C library of ``libs``, each pass from the
+    same reset, the libraries taking turns pass by pass (so that a slow spell of this shared machine, which can
+    last longer than one library's passes, falls on all of them alike). Per library: commands and codes
+    (identical in every pass: checked), each step's minimum time over the passes (the step's cost with the
+    machine's other jobs filtered out), the first pass's times and the core clock (GHz, the mean of its
+    estimates before each pass)."""
+    out: dict[str, list] = {}
     for k in range(passes):
-        c.reset(*loop["start"])
-        U_k, t_k, codes_k = c.replay(loop["y"], loop["y_ref"])
-        if U is None:
-            U, codes, best, one = U_k, codes_k, t_k, t_k
-        else:
+        for label, c in libs.items():
+            ghz = c.clock_ghz(2_000_000)
+            c.reset(*loop["start"])
+            U_k, t_k, codes_k = c.replay(loop["y"], loop["y_ref"])
+            if label not in out:
+                out[label] = [U_k, t_k, codes_k, t_k, [ghz]]
+                continue
+            U, best, codes, one, clocks = out[label]
             if not (np.array_equal(U_k, U) and np.array_equal(codes_k, codes)):
-                raise RuntimeError(f"the C library's pass {k} differs from its first: the step is not deterministic")
-            best = np.minimum(best, t_k)
-    assert U is not None and codes is not None and best is not None and one is not None
-    return U, best, codes, one
+                raise RuntimeError(f"{label}: pass {k} differs from the first: the step is not deterministic")
+            out[label] = [U, np.minimum(best, t_k), codes, one, [*clocks, ghz]]
+    return {label: (U, best, codes, one, float(np.mean(clocks)))
+            for label, (U, best, codes, one, clocks) in out.items()}
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -305,10 +311,8 @@ def run(quick: bool = False) -> list[dict]:
                                  "max_du": float(np.abs(x - x_d).max())})
                 rows.append({**base, "method": "Python KoopmanController (kqp)", **_stats(t_kqp),
                              "iterations": float(np.mean(it_kqp)), "max_du": float(np.abs(U_kqp - loop["u"]).max())})
-                for label, c in libs.items():
-                    ghz = c.clock_ghz()
-                    U_c, t_c, codes, t_one = c_replays(c, loop, passes)
-                    ghz = 0.5 * (ghz + c.clock_ghz())  # (the clock before and after the replays)
+                for label, (U_c, t_c, codes, t_one, ghz) in c_replays(libs, loop, passes).items():
+                    c = libs[label]
                     rows.append({**base, "method": label, **_stats(t_c), "max_us": 1e6 * float(t_c[1:].max()),
                                  "clock_ghz": ghz,
                                  "median_us_one_pass": 1e6 * float(np.median(t_one[1:])), "passes": passes,
