@@ -32,8 +32,8 @@
 
 /* Runtime dispatch of the hot entry points (the solves, and the exported controller's step): on
  * x86-64 with GCC 11 or later and glibc, each is built twice with its callees inlined, for the
- * x86-64 baseline (SSE2) and for x86-64-v3 (AVX2 and FMA: about half the instructions at the
- * sizes of docs/benchmarks.md), and the loader picks the one the CPU runs. Off with
+ * x86-64 baseline (SSE2) and for x86-64-v3 (AVX2 and FMA: a third to a half of the instructions
+ * at the sizes of docs/benchmarks.md), and the loader picks the one the CPU runs. Off with
  * -DKOOPMPC_NO_DISPATCH, and when the build targets a CPU with AVX2 already (-march=...). */
 #if !defined(KOOPMPC_NO_DISPATCH) && defined(__GNUC__) && !defined(__clang__) && __GNUC__ >= 11 && \
     defined(__x86_64__) && defined(__GLIBC__) && !defined(__AVX2__)

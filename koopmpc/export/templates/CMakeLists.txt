@@ -2,6 +2,7 @@
 #   cmake -S . -B build && cmake --build build          double precision
 #   cmake -S . -B build -DKMPC_FLOAT=ON                  single precision
 #   cmake -S . -B build -DKMPC_NATIVE=ON                 -march=native (this machine only)
+#   cmake -S . -B build -DKMPC_NO_DISPATCH=ON            without the AVX2/FMA copy of the step (see kbox.h)
 cmake_minimum_required(VERSION 3.10)
 project(kmpc C)
 set(CMAKE_C_STANDARD 99)
@@ -17,6 +18,10 @@ if(KMPC_FLOAT)
   target_compile_definitions(kmpc PUBLIC KOOPMPC_FLOAT)
 endif()
 option(KMPC_NATIVE "this machine's own instruction set (-march=native: not portable)" OFF)
+option(KMPC_NO_DISPATCH "the x86-64 baseline alone, without the AVX2/FMA copy picked at load time" OFF)
+if(KMPC_NO_DISPATCH)
+  target_compile_definitions(kmpc PRIVATE KOOPMPC_NO_DISPATCH)
+endif()
 if(CMAKE_C_COMPILER_ID MATCHES "GNU|Clang")
   # -O3 (Release): the matrix-vector loops vectorise; fused multiply-adds where the target has them
   target_compile_options(kmpc PRIVATE -ffp-contract=fast $<$<BOOL:${KMPC_NATIVE}>:-march=native>)

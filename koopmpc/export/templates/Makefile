@@ -2,6 +2,8 @@
 #   make                  double precision
 #   make FLOAT=1          single precision (kmpc_real = float)
 #   make NATIVE=1         for this machine's own instruction set (-march=native: not portable)
+#   make CPPFLAGS=-DKOOPMPC_NO_DISPATCH   without the AVX2/FMA copy of the step (x86-64, GCC >= 11, glibc:
+#                         the default build holds one, which the loader picks on processors that have AVX2)
 #   make CFLAGS="-std=c99 -O3 -ffp-contract=fast -mcpu=cortex-a72"   e.g. for a Raspberry Pi 4
 # -O3: GCC vectorises the matrix-vector loops only from -O3 (at -O2 the step is about 1.8x slower);
 # -ffp-contract=fast: fused multiply-adds where the target has them (aarch64), rounding within an ulp
