@@ -143,6 +143,7 @@ class KQPSolver:
         self.box, self.box_pause = bool(box), max(0, int(box_pause))
         self._max_iter = DEFAULT_MAX_ITER
         self._s: _KQP | None = None
+        self._fresh = False  # set up and not solved since: a reset has nothing to undo
 
     def setup(self, H: Any, A_ineq: Any, l: np.ndarray, u: np.ndarray) -> None:
         # (scipy-stubs' issparse narrows to the abstract SparseABC, which declares no methods: cast back)
@@ -162,6 +163,7 @@ class KQPSolver:
         self._imem = np.zeros(self._lib.kqp_mem_ints(nv, nr), dtype=np.intc)
         self._s = _KQP()
         self._nv, self._nr = nv, nr
+        self._fresh = False
         self.reset()
         self._set_bounds(l, u)
         self._x = np.ctypeslib.as_array((ctypes.c_double * nv).from_address(self._s.x))
@@ -170,11 +172,14 @@ class KQPSolver:
     def reset(self) -> None:
         """Set the C solver up afresh from the QP of :meth:`setup`: no warm start, factor or pause carried
         over (as the exported library's ``kmpc_reset``), so the same QPs give the same solutions bit for bit.
-        The iteration limit is kept."""
+        The iteration limit is kept. (Right after :meth:`setup`, or another reset, without a solve between,
+        the solver is fresh already and is not set up again: ``MPC`` resets its backend after setting it up.)"""
         assert self._s is not None, "KQPSolver.reset called before setup"
         nv, nr = self._nv, self._nr
-        self._lib.kqp_setup(ctypes.byref(self._s), nv, nr, self._J0.ctypes.data, *(a.ctypes.data for a in self._rows),
-                            self._mem.ctypes.data, self._imem.ctypes.data)
+        if not self._fresh:
+            self._lib.kqp_setup(ctypes.byref(self._s), nv, nr, self._J0.ctypes.data,
+                                *(a.ctypes.data for a in self._rows), self._mem.ctypes.data, self._imem.ctypes.data)
+            self._fresh = True
         self._s.tol = self.tol
         self._s.use_box = int(self.box and nr == 0)
         self._s.box_pause = self.box_pause
@@ -197,6 +202,7 @@ class KQPSolver:
     def solve(self, q, l=None, u=None, warm_start=None):
         t0 = time.perf_counter()
         assert self._s is not None, "KQPSolver.solve called before setup"
+        self._fresh = False
         if l is not None or u is not None:
             self._set_bounds(self._l if l is None else np.asarray(l, float),
                              self._u if u is None else np.asarray(u, float))
