@@ -266,8 +266,9 @@ int kmpc_reset(kmpc_t *c, const kmpc_real *y_history, int n_rows, const kmpc_rea
     for (k = 0; k < KMPC_NHCOLS; ++k)
         if (kmpc_H_cols[k] < KMPC_N)
             for (j = 0; j < KMPC_P; ++j) c->x[KMPC_N + j] -= kmpc_H_dense[(size_t)k * KMPC_P + j] * c->x[kmpc_H_cols[k]];
-    for (k = 0; k < KMPC_NHUNIT; ++k)
-        if (kmpc_H_unit_cols[k] < KMPC_N) c->x[KMPC_N + kmpc_H_unit_rows[k]] -= c->x[kmpc_H_unit_cols[k]];
+    for (k = 0; k < KMPC_NHUNITRUNS; ++k)
+        for (j = 0; j < kmpc_H_run_len[k]; ++j)
+            if (kmpc_H_run_col[k] + j < KMPC_N) c->x[KMPC_N + kmpc_H_run_row[k] + j] -= c->x[kmpc_H_run_col[k] + j];
 #endif
     if (c->started) qp_setup_all(c); /* (after kmpc_init it is already fresh) */
     memcpy(c->u_prev, u_held, sizeof(c->u_prev));
