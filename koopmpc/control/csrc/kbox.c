@@ -282,14 +282,14 @@ static void add_columns(kqp_real *restrict y, const kqp_real *H, int nv, const i
     }
 }
 
-/* c += sign * H[:, j] (x_j - x_unc_j) over the listed variables */
-static void update_c(kbox_t *s, const int *list, int n, kqp_real sign)
+/* y += sign * H[:, j] (x_j - x_unc_j) over the listed variables */
+static void add_gradient(kbox_t *s, kqp_real *restrict y, const int *list, int n, kqp_real sign)
 {
     int k;
     kqp_real *a = s->v; /* (scratch: no factor update is under way) */
     s->work += (long)n * s->nv;
     for (k = 0; k < n; ++k) a[k] = sign * (s->x[list[k]] - s->xunc[list[k]]);
-    add_columns(s->c, s->H, s->nv, list, a, n);
+    add_columns(y, s->H, s->nv, list, a, n);
 }
 
 /* the free set's factor for the states in s->state: the kept one with the variables that changed
@@ -321,15 +321,11 @@ static int refresh_factor(kbox_t *s)
  * the worst first; returns their number */
 static int wrong_multipliers(kbox_t *s)
 {
-    int nv = s->nv, j, k, n = 0, nfree = s->nf, jw = -1;
-    kqp_real *restrict g = s->xd, *a = s->v, worst = s->dual_tol;
-    const kqp_real *H = s->H, *x = s->x, *xu = s->xunc;
+    int nv = s->nv, j, n = 0, jw = -1;
+    kqp_real *restrict g = s->xd, worst = s->dual_tol;
     const int *st = s->state;
-    const int *fl = s->freel; /* (the factor is up to date: its list is the free set) */
-    s->work += (long)nv * s->nf;
     memcpy(g, s->c, sizeof(kqp_real) * nv);
-    for (k = 0; k < nfree; ++k) a[k] = x[fl[k]] - xu[fl[k]];
-    add_columns(g, H, nv, fl, a, nfree);
+    add_gradient(s, g, s->freel, s->nf, 1); /* (the factor is up to date: its list is the free set) */
     { /* at a lower bound the multiplier is g, at an upper bound -g, and a free variable has none:
        * first a branch-free count (vectorised), the list only when some are wrong */
         kqp_real tol = s->dual_tol;
@@ -409,7 +405,7 @@ KQP_DISPATCH int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real
         n += st[i] != 0;
     }
     /* c = H_{:,A} (x_A - x_unc_A) */
-    update_c(s, s->list, n, 1);
+    add_gradient(s, s->c, s->list, n, 1);
     for (;;) {
         int f, blk = -1, bside = 0;
         const int *fl; /* the free variables, in the order of w */
@@ -466,7 +462,7 @@ KQP_DISPATCH int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real
             if (fresh) /* (fl is the factor's list) */
                 for (k = f - 1; k >= 0; --k)
                     if (st[s->freel[k]]) chol_delete(s, k);
-            update_c(s, s->list, n, 1);
+            add_gradient(s, s->c, s->list, n, 1);
             n = 1;
             continue;
         }
@@ -476,7 +472,7 @@ KQP_DISPATCH int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real
         if (n == 0) break;
         if (++iter > s->max_iter) goto limit;
         if (freed++ >= s->block_steps) n = 1; /* the worst only */
-        update_c(s, s->list, n, -1);
+        add_gradient(s, s->c, s->list, n, -1);
         for (k = 0; k < n; ++k) {
             st[s->list[k]] = 0;
             if (!chol_append(s, s->list[k])) goto numerical;
