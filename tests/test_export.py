@@ -245,10 +245,14 @@ def test_library_builds_as_strict_c99_with_make_and_runs_its_example(linear):
         assert res.returncode == 0, res.stderr
         run = subprocess.run(["./example"], cwd=out, capture_output=True, text=True, timeout=30)
         assert run.returncode == 0 and "per step" in run.stdout
+    replay = ["kmpc_replay.c", "kmpc_bench.c", "kmpc.c", "kqp.c", "kbox.c", "kmpc_data.c"]
+    res = subprocess.run([cc, "-std=c99", "-pedantic", "-Wall", "-Wextra", "-Werror", "-DKOOPMPC_NO_DISPATCH",
+                          *replay, "-lm", "-o", "replay"], cwd=out, capture_output=True, text=True)  # fmt: skip
+    assert res.returncode == 0, res.stderr
     if shutil.which("make"):
         res = subprocess.run(["make", "-s", f"CC={cc}"], cwd=out, capture_output=True, text=True)
         assert res.returncode == 0, res.stderr
-        assert (out / "libkmpc.a").is_file()
+        assert (out / "libkmpc.a").is_file() and (out / "kmpc_replay").is_file()
 
 
 def test_reset_and_step_check_their_arguments(linear):
@@ -365,32 +369,43 @@ def arm(tmp_path_factory):
             "tmp": tmp_path_factory.mktemp("arm")}  # fmt: skip
 
 
+def _arm_loop(arm, which):
+    """The default Python controller of one arm model in 300 closed-loop steps (0.1 mm noise, 10% lost
+    markers), its exported library and the start the others reset from; computed once per model."""
+    from koopmpc.loop import run_controller
+    from koopmpc.plants import HelicalArm
+
+    key = f"loop_{which}"
+    if key not in arm:
+        model, im = arm["models"][which], InputMap.valves()
+        options = {"input_map": im, "rest_output": arm["rest"]}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NumericalWarning)
+            py = KoopmanController(model, arm["verify"], **options)
+            py_kqp = KoopmanController(model, arm["verify"], solver="kqp", solver_options={"stage_vars": 3},
+                                       **options)
+        out = export_c(py, arm["tmp"] / which)
+        y_ref = arm["rest"] + np.tile([15.0, 0.0, -5.0], 15)
+        res = run_controller(HelicalArm(seed=4, dropout=0.1), py, y_ref, 300, warmup_steps=5)
+        plant = HelicalArm(seed=4, dropout=0.1)  # the same start and measurements for the others
+        history = [plant.reset()] + [plant.step(im.plant_inputs(im.lower)) for _ in range(5)]
+        arm[key] = {"py_kqp": py_kqp, "out": out, "y_ref": y_ref, "res": res, "im": im,
+                    "start": np.vstack(history[:-1])}  # fmt: skip
+    return arm[key]
+
+
 @pytest.mark.sim
 @pytest.mark.parametrize("which", ["full", "reduced"])
 def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, record_property):
     """300 closed-loop steps with 0.1 mm noise and 10% lost markers; float build's error reported."""
-    from koopmpc.loop import run_controller
-    from koopmpc.plants import HelicalArm
-
-    model, im = arm["models"][which], InputMap.valves()
-    options = {"input_map": im, "rest_output": arm["rest"]}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", NumericalWarning)
-        py = KoopmanController(model, arm["verify"], **options)
-        py_kqp = KoopmanController(model, arm["verify"], solver="kqp", solver_options={"stage_vars": 3}, **options)
-    out = export_c(py, arm["tmp"] / which)
+    loop = _arm_loop(arm, which)
+    res, im, start, y_ref, out = loop["res"], loop["im"], loop["start"], loop["y_ref"], loop["out"]
     libs = {"double": load_c(out)}
     if which == "full":  # the float build's error, reported once (its build costs seconds)
         libs["float"] = load_c(out, float_build=True)
-    y_ref = arm["rest"] + np.tile([15.0, 0.0, -5.0], 15)
-    res = run_controller(HelicalArm(seed=4, dropout=0.1), py, y_ref, 300, warmup_steps=5)
     assert np.isnan(res.y).mean() > 0.05  # markers were lost
-    # the same start and measurements for the others
-    plant = HelicalArm(seed=4, dropout=0.1)
-    history = [plant.reset()] + [plant.step(im.plant_inputs(im.lower)) for _ in range(5)]
-    start = np.vstack(history[:-1])
     U = {}
-    for name, c in {"kqp": py_kqp, **libs}.items():
+    for name, c in {"kqp": loop["py_kqp"], **libs}.items():
         c.reset(start, np.tile(im.lower, (len(start), 1)), u_held=im.lower)
         U[name] = np.array([c.step(res.y[k], y_ref) for k in range(300)])
         assert np.all(U[name] >= im.lower - 1e-7) and np.all(U[name] <= im.upper + 1e-7)
@@ -402,6 +417,26 @@ def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, recor
         record_property(f"float_build_max_abs_du_{which}", float_error)
         print(f"{which}: float build max |du| = {float_error:.2e}")
         assert np.isfinite(float_error)
+
+
+@pytest.mark.sim
+def test_arm_reduced_model_on_a_raspberry_pi_core(arm, tmp_path):
+    """The reduced model's library cross-compiled for the Pi 4's 64-bit system (Cortex-A72) and run
+    under QEMU as the kmpc_replay program: the Python controller's commands to 1e-6."""
+    from koopmpc.export.replay import PROGRAM_CFLAGS, build_replay, run_replay, write_replay_input
+
+    cc, emulator = "aarch64-linux-gnu-gcc", "qemu-aarch64"
+    if shutil.which(cc) is None or shutil.which(emulator) is None:
+        pytest.skip(f"{cc} and {emulator} are needed (Debian/Ubuntu: gcc-aarch64-linux-gnu, qemu-user)")
+    loop = _arm_loop(arm, "reduced")
+    res, im = loop["res"], loop["im"]
+    inp = write_replay_input(tmp_path / "in.bin", loop["start"], res.y[:300], loop["y_ref"],
+                             u_history=np.tile(im.lower, (len(loop["start"]), 1)), u_held=im.lower)
+    exe = build_replay(loop["out"], cc=cc, cflags=(*PROGRAM_CFLAGS, "-static", "-mcpu=cortex-a72"),
+                       program=tmp_path / "kmpc_replay_aarch64")
+    out, _ = run_replay(exe, inp, tmp_path / "out.bin", passes=1, runner=(emulator,))
+    assert np.abs(out.u - res.u).max() < TOL
+    assert np.all(out.u >= im.lower) and np.all(out.u <= im.upper)
 
 
 @pytest.mark.sim

@@ -1,4 +1,4 @@
-# The exported koopmpc controller as a static library (kmpc) and an example loop.
+# The exported koopmpc controller as a static library (kmpc), an example loop and kmpc_replay.
 #   cmake -S . -B build && cmake --build build          double precision
 #   cmake -S . -B build -DKMPC_FLOAT=ON                  single precision
 #   cmake -S . -B build -DKMPC_NATIVE=ON                 -march=native (this machine only)
@@ -32,3 +32,5 @@ if(MATH_LIBRARY)
 endif()
 add_executable(example_loop example_loop.c)
 target_link_libraries(example_loop kmpc)
+add_executable(kmpc_replay kmpc_replay.c kmpc_bench.c)
+target_link_libraries(kmpc_replay kmpc)

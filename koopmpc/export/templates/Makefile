@@ -1,4 +1,5 @@
-# Build the exported koopmpc controller: a static library libkmpc.a and the example loop.
+# Build the exported koopmpc controller: a static library libkmpc.a, the example loop and kmpc_replay
+# (recorded measurements through the library: its commands and step times, docs/embedded.md).
 #   make                  double precision
 #   make FLOAT=1          single precision (kmpc_real = float)
 #   make NATIVE=1         for this machine's own instruction set (-march=native: not portable)
@@ -17,7 +18,7 @@ CPPFLAGS += -DKOOPMPC_FLOAT
 endif
 OBJ = kmpc.o kqp.o kbox.o kmpc_data.o
 
-all: libkmpc.a example_loop
+all: libkmpc.a example_loop kmpc_replay
 
 libkmpc.a: $(OBJ)
 	$(AR) rcs $@ $(OBJ)
@@ -28,7 +29,10 @@ libkmpc.a: $(OBJ)
 example_loop: example_loop.c libkmpc.a
 	$(CC) $(CPPFLAGS) $(CFLAGS) example_loop.c libkmpc.a -lm -o $@
 
+kmpc_replay: kmpc_replay.c kmpc_bench.c libkmpc.a
+	$(CC) $(CPPFLAGS) $(CFLAGS) kmpc_replay.c kmpc_bench.c libkmpc.a -lm -o $@
+
 clean:
-	rm -f $(OBJ) libkmpc.a example_loop
+	rm -f $(OBJ) libkmpc.a example_loop kmpc_replay
 
 .PHONY: all clean
