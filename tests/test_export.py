@@ -451,5 +451,11 @@ def test_cli_export_writes_the_library_and_refuses_to_overwrite(arm, tmp_path, c
     assert main(args) == 0
     assert (out / "kmpc.h").is_file() and (out / "kmpc_data.c").is_file() and (out / "Makefile").is_file()
     assert "#define KMPC_HOR 10" in (out / "kmpc_data.h").read_text()
+    head = (out / "replay_check.bin").read_bytes()[:36]  # recorded steps with the Python commands
+    assert head[:8] == b"KMPCRIN1" and list(np.frombuffer(head, "<i4", 7, 8)[[0, 1, 4, 6]]) == [45, 3, 300, 1]
     assert main(args) == 2  # the files exist now: --force is needed
     assert "--force" in capsys.readouterr().err
+    assert main([*args[:-1], "--force"]) == 0  # built here: the library, and the check run on this computer
+    printed = capsys.readouterr().out
+    assert "compiled and loaded" in printed and "commands against the expected ones" in printed
+    assert printed.rstrip().endswith(": match")

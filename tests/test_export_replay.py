@@ -17,7 +17,14 @@ from koopmpc import Delays, KoopmanModel
 from koopmpc.control import InputMap, KoopmanController
 from koopmpc.errors import KoopmpcError
 from koopmpc.export import export_c
-from koopmpc.export.replay import PROGRAM_CFLAGS, build_replay, read_replay_output, run_replay, write_replay_input
+from koopmpc.export.replay import (
+    PROGRAM_CFLAGS,
+    build_replay,
+    read_replay_output,
+    record_replay,
+    run_replay,
+    write_replay_input,
+)
 
 TOL = 1e-6
 #: (compiler, emulator, flags) of the Raspberry Pi 4's Cortex-A72 under a 64-bit and a 32-bit system
@@ -72,7 +79,7 @@ def recorded(request, tmp_path_factory):
     inp = write_replay_input(tmp / "in.bin", start, Y, R, u_held=[0.0, 0.0])
     lower, upper = np.array([-1.0, -0.6]), np.array([1.0, 0.9])
     assert np.mean(np.isclose(U, lower) | np.isclose(U, upper)) > 0.1  # the bounds bind
-    return {"out": out, "exe": exe, "input": inp, "U": U, "tmp": tmp, "lower": lower, "upper": upper}
+    return {"ctrl": ctrl, "out": out, "exe": exe, "input": inp, "U": U, "tmp": tmp, "lower": lower, "upper": upper}
 
 
 def test_replay_program_gives_the_python_controllers_commands(recorded):
@@ -82,6 +89,23 @@ def test_replay_program_gives_the_python_controllers_commands(recorded):
     assert np.all(res.codes == 0) and res.identical
     assert np.all(res.u >= recorded["lower"]) and np.all(res.u <= recorded["upper"])
     assert np.all(res.step_time_s > 0) and "step median" in line and "passes identical" in line
+
+
+def test_the_program_checks_its_commands_against_the_python_controllers(recorded, tmp_path):
+    """record_replay stores the Python commands; the program compares by itself (status 4 beyond the tolerance)."""
+    A0, B0, _ = _model()
+    ctrl = recorded["ctrl"]
+    start, Y, R, U = _closed_loop(A0, B0, ctrl, steps=60, seed=2)
+    U_rec = record_replay(ctrl, tmp_path / "check.bin", start, Y, R, u_held=[0.0, 0.0])
+    np.testing.assert_array_equal(U_rec, U)  # the same controller from the same reset: the same commands
+    res, line = run_replay(recorded["exe"], tmp_path / "check.bin", tmp_path / "o.bin", passes=1)
+    assert "against the expected ones" in line and line.endswith(": match")
+    bad = U.copy()
+    bad[30, 1] += 1e-3
+    write_replay_input(tmp_path / "bad.bin", start, Y, R, u_held=[0.0, 0.0], expected=bad, tolerance=1e-6)
+    with pytest.raises(KoopmpcError, match=r"(?s)status 4 .*max \|du\| = 0.001 \(tolerance 1e-06\): DIFFER"):
+        run_replay(recorded["exe"], tmp_path / "bad.bin", tmp_path / "o2.bin", passes=1)
+    assert np.abs(read_replay_output(tmp_path / "o2.bin").u - U).max() < TOL  # the output is still written
 
 
 def test_float_build_of_the_program_reports_single_precision(recorded):
@@ -135,5 +159,11 @@ def test_replay_files_check_their_arguments(tmp_path):
     (tmp_path / "bad.bin").write_bytes(b"not a replay output at all, longer than 36 bytes ...")
     with pytest.raises(KoopmpcError, match="is not a kmpc_replay output"):
         read_replay_output(tmp_path / "bad.bin")
+    with pytest.raises(KoopmpcError, match=r"expected must have shape \(5, 1\), got \(4, 1\)"):
+        write_replay_input(tmp_path / "a.bin", np.zeros((2, 3)), np.zeros((5, 3)), np.zeros(3), u_held=[0.0],
+                           expected=np.zeros((4, 1)))
+    with pytest.raises(KoopmpcError, match="tolerance must be"):
+        write_replay_input(tmp_path / "a.bin", np.zeros((2, 3)), np.zeros((5, 3)), np.zeros(3), u_held=[0.0],
+                           expected=np.zeros((5, 1)), tolerance=-1.0)
     with pytest.raises(KoopmpcError, match="is not an exported library"):
         build_replay(tmp_path)

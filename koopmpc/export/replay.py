@@ -1,12 +1,12 @@
 """Check and time an exported controller on the computer it is built for: the ``kmpc_replay`` program.
 
-A lab records a closed loop of the Python controller (measurements, targets, commands), writes the
-measurements and targets with :func:`write_replay_input`, builds ``kmpc_replay`` from the exported
-folder for the robot's computer (``make`` there, or :func:`build_replay` with a cross compiler),
-runs it on that computer and compares the commands that :func:`read_replay_output` reads back with
-the Python controller's (``docs/embedded.md``, "Checking a build on the robot's computer"). The
-file formats are in ``kmpc_replay.c``'s header comment; both are little-endian, as are x86-64 and
-the Raspberry Pi's Arm cores.
+:func:`record_replay` runs the Python controller over recorded steps and writes them with its
+commands (or :func:`write_replay_input` writes steps alone). ``kmpc_replay``, built from the
+exported folder on the robot's computer (``make``) or here by :func:`build_replay` with a cross
+compiler, runs the steps through the library, compares its commands with the Python controller's
+by itself and writes them with each step's time; :func:`read_replay_output` reads that back
+(``docs/embedded.md``, "Check the build there"). The file formats are in ``kmpc_replay.c``'s
+header comment; both are little-endian, as are x86-64 and the Raspberry Pi's Arm cores.
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from koopmpc._validation import as_array, check_shape, positive_int
+from koopmpc._validation import as_array, check_shape, positive_float, positive_int
 from koopmpc.errors import KoopmpcError
 from koopmpc.export._build import CompilerNotFoundError, find_compiler
 from koopmpc.files import write_bytes_atomic
 
-__all__ = ["PROGRAM_CFLAGS", "ReplayOutput", "build_replay", "read_replay_output", "run_replay",
+__all__ = ["PROGRAM_CFLAGS", "ReplayOutput", "build_replay", "read_replay_output", "record_replay", "run_replay",
            "write_replay_input"]
 
 #: Flags of the replay program: the exported Makefile's.
@@ -42,7 +42,7 @@ def _rows(value: Any, name: str, width: int | None, *, allow_nan: bool) -> np.nd
 
 
 def write_replay_input(path: str | Path, y_history: Any, Y: Any, Y_ref: Any, *, u_history: Any = None,
-                       u_held: Any = None) -> Path:
+                       u_held: Any = None, expected: Any = None, tolerance: float = 1e-6) -> Path:
     """Write the input of ``kmpc_replay``: a reset and the steps that follow it.
 
     Parameters
@@ -59,6 +59,11 @@ def write_replay_input(path: str | Path, y_history: Any, Y: Any, Y_ref: Any, *, 
         Commands held before the samples of ``y_history``; ``None``: a start from rest.
     u_held : array_like of shape (m,), optional
         The command the plant holds until the first step (``None``: the last row of ``u_history``).
+    expected : array_like of shape (T, m), optional
+        The commands the library must give (the Python controller's: :func:`record_replay`); the
+        program then compares its own with them and exits with status 4 beyond ``tolerance``.
+    tolerance : float
+        Largest absolute difference from ``expected`` accepted (duty).
 
     Returns
     -------
@@ -87,12 +92,53 @@ def write_replay_input(path: str | Path, y_history: Any, Y: Any, Y_ref: Any, *, 
     if m is None:
         raise KoopmpcError("the number of commands m is unknown: give u_history (k, m) or u_held (m,) "
                            "(for a start from rest, u_held = the lower bounds)")
-    header = np.array([p, m, yh.shape[0], uh.shape[0], T, int(held is not None)], dtype="<i4")
-    parts = [_IN_MAGIC, header.tobytes(), yh.tobytes(), uh.tobytes()]
+    exp = None
+    if expected is not None:
+        exp = _rows(expected, "expected", m, allow_nan=False)
+        check_shape(exp, (T, m), "expected")
+    tol = positive_float(tolerance, "tolerance")
+    header = np.array([p, m, yh.shape[0], uh.shape[0], T, int(held is not None), int(exp is not None)], dtype="<i4")
+    parts = [_IN_MAGIC, header.tobytes(), np.array([tol], dtype="<f8").tobytes(), yh.tobytes(), uh.tobytes()]
     if held is not None:
         parts.append(held.tobytes())
     parts += [Yv.tobytes(), R.tobytes()]
+    if exp is not None:
+        parts.append(exp.tobytes())
     return write_bytes_atomic(path, b"".join(parts))
+
+
+def record_replay(controller: Any, path: str | Path, y_history: Any, Y: Any, Y_ref: Any, *, u_history: Any = None,
+                  u_held: Any = None, tolerance: float = 1e-6) -> np.ndarray:
+    """Run a Python controller over recorded steps and write them, with its commands as the expected ones.
+
+    ``kmpc_replay`` on the robot's computer then checks the library built there against the Python
+    controller by itself (its exit status is 4 when a command differs by more than ``tolerance``).
+
+    Parameters
+    ----------
+    controller : KoopmanController
+        The controller that was exported (reset here).
+    path, y_history, Y, Y_ref, u_history, u_held, tolerance
+        As :func:`write_replay_input`; ``u_held=None`` without ``u_history`` is a start from rest
+        (the lower bounds held).
+
+    Returns
+    -------
+    numpy.ndarray of shape (T, m)
+        The controller's commands.
+    """
+    yh = as_array(y_history, "y_history", ndim=(1, 2), allow_nan=True)
+    Yv = as_array(Y, "Y", ndim=2, allow_nan=True)
+    R = as_array(Y_ref, "Y_ref", ndim=(1, 2))
+    if R.ndim == 1:
+        R = np.tile(R, (Yv.shape[0], 1))
+    check_shape(R, Yv.shape, "Y_ref")
+    if u_held is None and u_history is None:
+        u_held = controller.input_map.lower
+    controller.reset(yh, u_history, u_held=u_held)
+    U = np.array([controller.step(y, r) for y, r in zip(Yv, R)])
+    write_replay_input(path, yh, Yv, R, u_history=u_history, u_held=u_held, expected=U, tolerance=tolerance)
+    return U
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,7 +160,7 @@ class ReplayOutput:
     real_bytes : int
         8 (double build) or 4 (float build).
     clock_ghz : float
-        The core clock estimated before the passes (``kmpc_clock_ghz``).
+        The core clock estimated right after the passes (``kmpc_clock_ghz``).
     """
 
     u: np.ndarray
@@ -219,7 +265,8 @@ def run_replay(program: str | Path, input_path: str | Path, output_path: str | P
     Raises
     ------
     KoopmpcError
-        When the program exits with an error (its message is included).
+        When the program exits with an error (its message is included), or when its commands differ
+        from the input's expected ones by more than its tolerance (the output is written).
     """
     passes = positive_int(passes, "passes")
     cmd = [*runner, str(program), str(input_path), str(output_path), str(passes)]

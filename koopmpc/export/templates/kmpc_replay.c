@@ -1,19 +1,22 @@
 /* kmpc_replay: run recorded measurements through the exported controller and write its commands
  * and the time of each step, to check and time a build on the computer it is for (not part of the
- * embedded library; koopmpc.export.write_replay_input writes the input, read_replay_output reads
- * the output: docs/embedded.md, "Checking a build on the robot's computer").
+ * embedded library; koopmpc.export.replay.record_replay writes the input, read_replay_output reads
+ * the output: docs/embedded.md, "Check the build there").
  *
  *     kmpc_replay IN OUT [PASSES]
  *
- * IN (little-endian): the 8 bytes "KMPCRIN1"; int32 p, m, n_y_rows, n_u_rows, T, has_u_held; then
- * float64 y_history (n_y_rows, p) with NaN = lost, u_history (n_u_rows, m), u_held (m) when
- * has_u_held, Y (T, p) with NaN = lost, Y_ref (T, p); all row-major.
+ * IN (little-endian): the 8 bytes "KMPCRIN1"; int32 p, m, n_y_rows, n_u_rows, T, has_u_held,
+ * has_expected; float64 tolerance; then float64 y_history (n_y_rows, p) with NaN = lost, u_history
+ * (n_u_rows, m), u_held (m) when has_u_held, Y (T, p) with NaN = lost, Y_ref (T, p), and when
+ * has_expected the commands expected (T, m) (the Python controller's: koopmpc.export.replay.
+ * record_replay), which the program compares with its own; all row-major.
  * OUT: the 8 bytes "KMPCROUT"; int32 T, m, passes, bytes per real of the build (8 or 4),
  * identical (1 when every pass gave the first pass's commands bit for bit); float64 clock in GHz;
  * float64 U (T, m) of the first pass; int32 codes (T) of kmpc_step; float64 step times (T) in ns,
  * each step's minimum over the passes.
  * Each pass starts from the same kmpc_reset. Exit status 0, or 1 (bad arguments or file), 2 (the
- * file's sizes are not this library's), 3 (kmpc_reset refused the history). */
+ * file's sizes are not this library's), 3 (kmpc_reset refused the history), 4 (the commands differ
+ * from the expected ones by more than the tolerance; the output is written). */
 #define _POSIX_C_SOURCE 199309L
 #include <stdint.h>
 #include <stdio.h>
@@ -59,10 +62,11 @@ int main(int argc, char **argv)
 {
     FILE *f;
     char magic[8];
-    int32_t h[6];
-    int p, m, ny, nu, T, has_held, passes = 20, ok = 1, identical = 1, n_err = 0, n_fb = 0, k, j, pass;
-    kmpc_real *yh, *uh, *held, *Y, *R, *U, *U1;
-    double *ns, *best, *sorted, clock;
+    int32_t h[7];
+    int p, m, ny, nu, T, has_held, has_exp, passes = 20, ok = 1, identical = 1, n_err = 0, n_fb = 0, k, j, pass;
+    kmpc_real *yh, *uh, *held, *Y, *R, *U, *U1, *expected;
+    double *ns, *best, *sorted, clock, tol, worst_du = 0;
+    int has_nan = 0, match = 1;
     int *codes, *codes1;
     if (argc < 3 || argc > 4 || (argc == 4 && (passes = atoi(argv[3])) < 1)) {
         fprintf(stderr, "usage: %s IN OUT [PASSES >= 1]\n", argv[0]);
@@ -73,19 +77,20 @@ int main(int argc, char **argv)
         fprintf(stderr, "kmpc_replay: cannot open %s\n", argv[1]);
         return 1;
     }
-    if (fread(magic, 1, 8, f) != 8 || memcmp(magic, "KMPCRIN1", 8) != 0 || fread(h, sizeof(int32_t), 6, f) != 6) {
+    if (fread(magic, 1, 8, f) != 8 || memcmp(magic, "KMPCRIN1", 8) != 0 || fread(h, sizeof(int32_t), 7, f) != 7 ||
+        fread(&tol, sizeof tol, 1, f) != 1) {
         fprintf(stderr, "kmpc_replay: %s is not a replay input (koopmpc.export.write_replay_input)\n", argv[1]);
         fclose(f);
         return 1;
     }
-    p = h[0], m = h[1], ny = h[2], nu = h[3], T = h[4], has_held = h[5];
+    p = h[0], m = h[1], ny = h[2], nu = h[3], T = h[4], has_held = h[5], has_exp = h[6];
     if (p != KMPC_P || m != KMPC_M) {
         fprintf(stderr, "kmpc_replay: %s has %d outputs and %d commands; this library has %d and %d\n", argv[1], p,
                 m, KMPC_P, KMPC_M);
         fclose(f);
         return 2;
     }
-    if (ny < 1 || nu < 0 || T < 1 || (has_held != 0 && has_held != 1)) {
+    if (ny < 1 || nu < 0 || T < 1 || (has_held != 0 && has_held != 1) || (has_exp != 0 && has_exp != 1)) {
         fprintf(stderr, "kmpc_replay: %s: bad sizes (y_history rows %d >= 1, u_history rows %d >= 0, steps %d >= 1)\n",
                 argv[1], ny, nu, T);
         fclose(f);
@@ -96,6 +101,7 @@ int main(int argc, char **argv)
     held = has_held ? read_reals(f, (size_t)m, &ok) : NULL;
     Y = read_reals(f, (size_t)T * p, &ok);
     R = read_reals(f, (size_t)T * p, &ok);
+    expected = has_exp ? read_reals(f, (size_t)T * m, &ok) : NULL;
     fclose(f);
     U = malloc(sizeof(kmpc_real) * (size_t)T * m);
     U1 = malloc(sizeof(kmpc_real) * (size_t)T * m);
@@ -109,7 +115,6 @@ int main(int argc, char **argv)
         return 1;
     }
     kmpc_init(&ctl);
-    clock = kmpc_clock_ghz(10000000L);
     for (pass = 0; pass < passes; ++pass) {
         int rc = kmpc_reset(&ctl, yh, ny, uh, nu, held);
         if (rc != KMPC_OK) {
@@ -124,6 +129,7 @@ int main(int argc, char **argv)
             identical &= memcmp(codes, codes1, sizeof(int) * (size_t)T) == 0;
         }
     }
+    clock = kmpc_clock_ghz(10000000L); /* (after the passes: a core that idled has ramped its clock up by then) */
     f = fopen(argv[2], "wb");
     if (!f) {
         fprintf(stderr, "kmpc_replay: cannot write %s\n", argv[2]);
@@ -150,6 +156,14 @@ int main(int argc, char **argv)
         fprintf(stderr, "kmpc_replay: writing %s failed\n", argv[2]);
         return 1;
     }
+    if (has_exp)
+        for (k = 0; k < T * m; ++k) {
+            double du = (double)U1[k] - (double)expected[k];
+            du = du < 0 ? -du : du;
+            if (du != du) has_nan = 1;
+            else if (du > worst_du) worst_du = du;
+        }
+    match = !has_nan && worst_du <= tol;
     memcpy(sorted, best, sizeof(double) * (size_t)T);
     qsort(sorted, (size_t)T, sizeof(double), cmp_double);
     j = (int)(0.9 * T);
@@ -158,7 +172,10 @@ int main(int argc, char **argv)
            KMPC_N, T, passes, sizeof(kmpc_real) == 8 ? "double" : "float", 1e-3 * sorted[T / 2],
            1e-3 * sorted[j < T ? j : T - 1], 1e-3 * sorted[T - 1], clock, n_fb, n_err,
            identical ? "identical" : "DIFFER");
+    if (has_exp)
+        printf("kmpc_replay: commands against the expected ones: max |du| = %.2g%s (tolerance %.2g): %s\n", worst_du,
+               has_nan ? " and NaN" : "", tol, match ? "match" : "DIFFER");
     free(yh), free(uh), free(held), free(Y), free(R), free(U), free(U1), free(ns), free(best), free(sorted);
-    free(codes), free(codes1);
-    return 0;
+    free(codes), free(codes1), free(expected);
+    return match ? 0 : 4;
 }
