@@ -393,12 +393,17 @@ KQP_DISPATCH int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real
     }
     /* a feasible start: the fixed ones at their bound (a bound no longer finite frees it), the free ones clipped */
     memset(s->c, 0, sizeof(kqp_real) * nv);
-    for (i = 0; i < nv; ++i) {
-        int si = st[i];
-        kqp_real xi = x[i] < lb[i] ? lb[i] : (x[i] > ub[i] ? ub[i] : x[i]);
-        si = (si == 1 && lb[i] > -KBOX_INF) ? 1 : ((si == 2 && ub[i] < KBOX_INF) ? 2 : 0);
-        x[i] = si == 1 ? lb[i] : (si == 2 ? ub[i] : xi);
-        st[i] = si;
+    { /* (no && and restrict pointers: one vectorised pass without a runtime overlap check; with a
+       * branch, the mixed states of a binding plan mispredicted) */
+        kqp_real *restrict xr = x;
+        int *restrict sr = st;
+        const kqp_real *restrict lo = lb, *restrict hi = ub;
+        for (i = 0; i < nv; ++i) {
+            kqp_real l = lo[i], h = hi[i], xi = xr[i] < l ? l : (xr[i] > h ? h : xr[i]);
+            int at_lo = (sr[i] == 1) & (l > -KBOX_INF), at_hi = (sr[i] == 2) & (h < KBOX_INF);
+            xr[i] = at_lo ? l : (at_hi ? h : xi);
+            sr[i] = at_lo + 2 * at_hi;
+        }
     }
     for (i = 0, n = 0; i < nv; ++i) { /* (branch-free) */
         s->list[n] = i;
