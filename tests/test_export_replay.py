@@ -149,6 +149,8 @@ def test_replay_program_refuses_another_librarys_input(recorded, tmp_path):
 def test_replay_files_check_their_arguments(tmp_path):
     with pytest.raises(KoopmpcError, match=r"Y must have shape \(any, 3\)"):
         write_replay_input(tmp_path / "a.bin", np.zeros((2, 3)), np.zeros((5, 2)), np.zeros(3), u_held=[0.0])
+    with pytest.raises(KoopmpcError, match="at least one row each, got 2 and 0"):
+        write_replay_input(tmp_path / "a.bin", np.zeros((2, 3)), np.zeros((0, 3)), np.zeros(3), u_held=[0.0])
     with pytest.raises(KoopmpcError, match="Y_ref contains NaN"):
         write_replay_input(tmp_path / "a.bin", np.zeros((2, 3)), np.zeros((5, 3)), [np.nan, 0, 0], u_held=[0.0])
     with pytest.raises(KoopmpcError, match="number of commands m is unknown"):

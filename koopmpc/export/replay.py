@@ -74,6 +74,8 @@ def write_replay_input(path: str | Path, y_history: Any, Y: Any, Y_ref: Any, *, 
     p = yh.shape[1]
     Yv = _rows(Y, "Y", p, allow_nan=True)
     T = Yv.shape[0]
+    if T < 1 or yh.shape[0] < 1:
+        raise KoopmpcError(f"y_history and Y need at least one row each, got {yh.shape[0]} and {T}")
     R = _rows(Y_ref, "Y_ref", p, allow_nan=False)
     if R.shape[0] == 1 and T > 1:
         R = np.ascontiguousarray(np.repeat(R, T, axis=0))
@@ -129,6 +131,8 @@ def record_replay(controller: Any, path: str | Path, y_history: Any, Y: Any, Y_r
     """
     yh = as_array(y_history, "y_history", ndim=(1, 2), allow_nan=True)
     Yv = as_array(Y, "Y", ndim=2, allow_nan=True)
+    if Yv.shape[0] < 1:
+        raise KoopmpcError(f"Y needs at least one row (a step), got shape {Yv.shape}")
     R = as_array(Y_ref, "Y_ref", ndim=(1, 2))
     if R.ndim == 1:
         R = np.tile(R, (Yv.shape[0], 1))
