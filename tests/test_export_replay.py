@@ -169,3 +169,23 @@ def test_replay_files_check_their_arguments(tmp_path):
                            expected=np.zeros((5, 1)), tolerance=-1.0)
     with pytest.raises(KoopmpcError, match="is not an exported library"):
         build_replay(tmp_path)
+
+
+def test_export_commands_check_steps_switch_between_recorded_poses():
+    """koopmpc export's check: the recording's start pose and its farthest pose, switched every 50 steps; a
+    channel lost throughout gets a finite target (0 here, the only value it can take)."""
+    from types import SimpleNamespace
+
+    from koopmpc.export.cli import _check_steps
+
+    y = np.zeros((400, 3))
+    y[:, 0] = 1.0
+    y[200:240, 1] = 5.0  # the excursion: the farthest pose
+    y[:, 2] = np.nan
+    y_history, Y, Y_ref = _check_steps(SimpleNamespace(episodes=[SimpleNamespace(y=y)]), history=11)
+    assert y_history.shape == (11, 3) and Y.shape == (300, 3) and np.isfinite(Y_ref).all()
+    np.testing.assert_array_equal(Y_ref[:50], np.tile([1.0, 0.0, 0.0], (50, 1)))
+    np.testing.assert_array_equal(Y_ref[50:100], np.tile([1.0, 5.0, 0.0], (50, 1)))
+    np.testing.assert_array_equal(Y_ref[100:150], Y_ref[:50])
+    with pytest.raises(KoopmpcError, match="first episode has 12 samples; the check needs more than 12"):
+        _check_steps(SimpleNamespace(episodes=[SimpleNamespace(y=y[:12])]), history=11)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import warnings
 
 import numpy as np
 
@@ -38,11 +39,13 @@ def _check_steps(data, history: int, steps: int = 300) -> tuple[np.ndarray, np.n
     if y.shape[0] < history + 2:
         raise KoopmpcError(f"data's first episode has {y.shape[0]} samples; the check needs more than {history + 1}")
     n = min(steps, y.shape[0] - history)
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # (all-NaN slices: channels lost throughout, filled below)
+        warnings.simplefilter("ignore", RuntimeWarning)
         start = np.nanmedian(y[: max(history, 10)], axis=0)
         start = np.where(np.isfinite(start), start, np.nanmedian(y, axis=0))
         start = np.where(np.isfinite(start), start, 0.0)
-        far_k = int(np.nanargmax(np.nanmean((y - start) ** 2, axis=1)))
+        dist = np.nanmean((y - start) ** 2, axis=1)
+        far_k = int(np.nanargmax(dist)) if np.isfinite(dist).any() else 0
         far = np.nanmedian(y[max(0, far_k - 15) : far_k + 16], axis=0)
     far = np.where(np.isfinite(far), far, start)
     Y_ref = np.array([start if (k // 50) % 2 == 0 else far for k in range(n)])
