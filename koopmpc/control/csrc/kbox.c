@@ -393,8 +393,8 @@ KQP_DISPATCH int kbox_solve_unc(kbox_t *s, const kqp_real *x_unc, const kqp_real
     }
     /* a feasible start: the fixed ones at their bound (a bound no longer finite frees it), the free ones clipped */
     memset(s->c, 0, sizeof(kqp_real) * nv);
-    { /* (no && and restrict pointers: one vectorised pass without a runtime overlap check; with a
-       * branch, the mixed states of a binding plan mispredicted) */
+    { /* (written without &&, on restrict pointers, so that every inlined copy vectorises: 1% fewer
+       * instructions per step with bounds binding, docs/benchmarks.md) */
         kqp_real *restrict xr = x;
         int *restrict sr = st;
         const kqp_real *restrict lo = lb, *restrict hi = ub;
