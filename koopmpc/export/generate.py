@@ -44,6 +44,14 @@ SOURCES = ("kqp.h", "kqp.c", "kbox.h", "kbox.c", "kmpc.h", "kmpc.c", "Makefile",
 OUTPUT_FILES = (*SOURCES, "kmpc_data.h", "kmpc_data.c", "kmpc_meta.json")
 
 
+def _runs(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Runs over which the paired index lists ``a`` and ``b`` both step by one: ``(start, length)``, the
+    start an index into ``a`` and ``b``."""
+    breaks = np.flatnonzero((np.diff(a) != 1) | (np.diff(b) != 1)) + 1
+    start = np.concatenate([[0], breaks]).astype(int) if a.size else np.zeros(0, int)
+    return start, np.diff(np.concatenate([start, [a.size]])).astype(int)
+
+
 def _lift_structure(model: Any) -> dict[str, Any]:
     from koopmpc.observables import Delays, Identity, Projected
 
@@ -153,15 +161,11 @@ def controller_data(controller: Any, *, preview: bool = False) -> dict[str, Any]
     h_cols = np.flatnonzero(H.any(axis=0) & ~h_unit)
     f_cols = np.flatnonzero(F[dense].any(axis=0))
     # the copies as runs of consecutive entries (the delay shift is a few blocks: one memmove each)
-    breaks = np.flatnonzero((np.diff(copy_dst) != 1) | (np.diff(copy_src) != 1)) + 1
-    run_start = np.concatenate([[0], breaks]).astype(int) if copy_dst.size else np.zeros(0, int)
-    run_len = np.diff(np.concatenate([run_start, [copy_dst.size]])).astype(int)
+    run_start, run_len = _runs(copy_dst, copy_src)
     f_contiguous = bool(f_cols.size) and bool(np.all(np.diff(f_cols) == 1))
     h_contiguous = bool(h_cols.size) and bool(np.all(np.diff(h_cols) == 1))
     # the unit columns as runs of consecutive rows and columns (one vectorised addition each)
-    h_breaks = np.flatnonzero((np.diff(h_unit_rows) != 1) | (np.diff(h_unit_cols) != 1)) + 1
-    h_run_start = np.concatenate([[0], h_breaks]).astype(int) if h_unit_cols.size else np.zeros(0, int)
-    h_run_len = np.diff(np.concatenate([h_run_start, [h_unit_cols.size]])).astype(int)
+    h_run_start, h_run_len = _runs(h_unit_rows, h_unit_cols)
 
     # the model's steady-state output for a held input (channels never seen at reset)
     steady = steady_state_gain(A, B, C)
