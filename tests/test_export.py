@@ -423,16 +423,16 @@ def test_arm_closed_loop_commands_equal_the_python_controllers(arm, which, recor
 def test_arm_reduced_model_on_a_raspberry_pi_core(arm, tmp_path):
     """The reduced model's library cross-compiled for the Pi 4's 64-bit system (Cortex-A72) and run
     under QEMU as the kmpc_replay program: the Python controller's commands to 1e-6."""
-    from koopmpc.export.replay import PROGRAM_CFLAGS, build_replay, run_replay, write_replay_input
+    from koopmpc.export.replay import PI4_TARGETS, PROGRAM_CFLAGS, build_replay, run_replay, write_replay_input
 
-    cc, emulator = "aarch64-linux-gnu-gcc", "qemu-aarch64"
+    cc, emulator, flags = PI4_TARGETS["aarch64"]
     if shutil.which(cc) is None or shutil.which(emulator) is None:
         pytest.skip(f"{cc} and {emulator} are needed (Debian/Ubuntu: gcc-aarch64-linux-gnu, qemu-user)")
     loop = _arm_loop(arm, "reduced")
     res, im = loop["res"], loop["im"]
     inp = write_replay_input(tmp_path / "in.bin", loop["start"], res.y[:300], loop["y_ref"],
                              u_history=np.tile(im.lower, (len(loop["start"]), 1)), u_held=im.lower)
-    exe = build_replay(loop["out"], cc=cc, cflags=(*PROGRAM_CFLAGS, "-static", "-mcpu=cortex-a72"),
+    exe = build_replay(loop["out"], cc=cc, cflags=(*PROGRAM_CFLAGS, "-static", *flags),
                        program=tmp_path / "kmpc_replay_aarch64")
     out, _ = run_replay(exe, inp, tmp_path / "out.bin", passes=1, runner=(emulator,))
     assert np.abs(out.u - res.u).max() < TOL

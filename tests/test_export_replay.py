@@ -18,6 +18,7 @@ from koopmpc.control import InputMap, KoopmanController
 from koopmpc.errors import KoopmpcError
 from koopmpc.export import export_c
 from koopmpc.export.replay import (
+    PI4_TARGETS,
     PROGRAM_CFLAGS,
     build_replay,
     read_replay_output,
@@ -27,11 +28,6 @@ from koopmpc.export.replay import (
 )
 
 TOL = 1e-6
-#: (compiler, emulator, flags) of the Raspberry Pi 4's Cortex-A72 under a 64-bit and a 32-bit system
-ARM_TARGETS = {
-    "aarch64": ("aarch64-linux-gnu-gcc", "qemu-aarch64", ("-mcpu=cortex-a72",)),
-    "armhf": ("arm-linux-gnueabihf-gcc", "qemu-arm", ("-mcpu=cortex-a72", "-mfpu=neon-fp-armv8", "-mfloat-abi=hard")),
-}
 ELF_MACHINE = {"aarch64": 183, "armhf": 40}  # e_machine of an ELF header: EM_AARCH64, EM_ARM
 
 
@@ -116,10 +112,10 @@ def test_float_build_of_the_program_reports_single_precision(recorded):
     assert np.abs(res.u - recorded["U"]).max() < 1e-3  # single precision: ~1e-6 relative per operation
 
 
-@pytest.mark.parametrize("target", sorted(ARM_TARGETS))
+@pytest.mark.parametrize("target", sorted(PI4_TARGETS))
 def test_raspberry_pi_builds_give_the_same_commands(recorded, target):
     """Cross-compiled for the Pi 4's Cortex-A72 and run under QEMU: equal to the Python commands."""
-    cc, emulator, flags = ARM_TARGETS[target]
+    cc, emulator, flags = PI4_TARGETS[target]
     if shutil.which(cc) is None or shutil.which(emulator) is None:
         pytest.skip(f"{cc} and {emulator} are needed (Debian/Ubuntu: gcc-{cc.removesuffix('-gcc')}, qemu-user)")
     exe = build_replay(recorded["out"], cc=cc, cflags=(*PROGRAM_CFLAGS, "-static", *flags),

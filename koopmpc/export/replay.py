@@ -25,11 +25,18 @@ from koopmpc.errors import KoopmpcError
 from koopmpc.export._build import CompilerNotFoundError, find_compiler
 from koopmpc.files import write_bytes_atomic
 
-__all__ = ["PROGRAM_CFLAGS", "ReplayOutput", "build_replay", "read_replay_output", "record_replay", "run_replay",
-           "write_replay_input"]
+__all__ = ["PI4_TARGETS", "PROGRAM_CFLAGS", "ReplayOutput", "build_replay", "read_replay_output", "record_replay",
+           "run_replay", "write_replay_input"]
 
 #: Flags of the replay program: the exported Makefile's.
 PROGRAM_CFLAGS = ("-std=c99", "-O3", "-ffp-contract=fast", "-Wall", "-Wextra")
+#: Cross builds for a Raspberry Pi 4 (Cortex-A72) under its 64-bit and its 32-bit system: target ->
+#: (compiler, QEMU user-mode emulator, target flags); add ``"-static"`` to run the program without the
+#: target's libraries (Debian/Ubuntu packages gcc-aarch64-linux-gnu, gcc-arm-linux-gnueabihf, qemu-user).
+PI4_TARGETS: dict[str, tuple[str, str, tuple[str, ...]]] = {
+    "aarch64": ("aarch64-linux-gnu-gcc", "qemu-aarch64", ("-mcpu=cortex-a72",)),
+    "armhf": ("arm-linux-gnueabihf-gcc", "qemu-arm", ("-mcpu=cortex-a72", "-mfpu=neon-fp-armv8", "-mfloat-abi=hard")),
+}
 _IN_MAGIC, _OUT_MAGIC = b"KMPCRIN1", b"KMPCROUT"
 _LIBRARY_SOURCES = ("kmpc_replay.c", "kmpc_bench.c", "kmpc.c", "kqp.c", "kbox.c", "kmpc_data.c")
 
