@@ -99,7 +99,7 @@ class CController:
         self._dtype = np.float32 if float_build else np.float64
         src = [self.out_dir / f for f in ("kmpc.c", "kqp.c", "kbox.c", "kmpc_data.c", "kmpc_bench.c")]
         # one file per source version: a process cannot load two libraries from one path (dlopen caches it)
-        parts = [*src, *(self.out_dir / f for f in ("kmpc.h", "kqp.h", "kbox.h", "kmpc_data.h"))]
+        parts = [*src, *(self.out_dir / f for f in ("kmpc.h", "kqp.h", "kbox.h", "kmpc_data.h", "kmpc_bench.h"))]
         digest = hashlib.sha256(b"".join(p.read_bytes() for p in parts) + " ".join(cflags).encode()).hexdigest()[:12]
         lib_path = self.out_dir / "build" / f"libkmpc{'_float' if float_build else ''}-{digest}"
         self._lib = ctypes.CDLL(str(build_shared(src, lib_path, defines=("KOOPMPC_FLOAT",) if float_build else (),

@@ -39,7 +39,7 @@ __all__ = ["controller_data", "write_library"]
 
 _BIG = 1e30
 SOURCES = ("kqp.h", "kqp.c", "kbox.h", "kbox.c", "kmpc.h", "kmpc.c", "Makefile", "CMakeLists.txt", "example_loop.c",
-           "kmpc_bench.c", "kmpc_replay.c")
+           "kmpc_bench.h", "kmpc_bench.c", "kmpc_replay.c")
 #: Every file :func:`koopmpc.export.export_c` writes (``build/`` holds what :func:`load_c` compiles).
 OUTPUT_FILES = (*SOURCES, "kmpc_data.h", "kmpc_data.c", "kmpc_meta.json")
 

@@ -29,7 +29,7 @@ libkmpc.a: $(OBJ)
 example_loop: example_loop.c libkmpc.a
 	$(CC) $(CPPFLAGS) $(CFLAGS) example_loop.c libkmpc.a -lm -o $@
 
-kmpc_replay: kmpc_replay.c kmpc_bench.c libkmpc.a
+kmpc_replay: kmpc_replay.c kmpc_bench.c kmpc_bench.h libkmpc.a
 	$(CC) $(CPPFLAGS) $(CFLAGS) kmpc_replay.c kmpc_bench.c libkmpc.a -lm -o $@
 
 clean:

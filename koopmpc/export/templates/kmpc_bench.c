@@ -3,7 +3,7 @@
 #define _POSIX_C_SOURCE 199309L
 #include <time.h>
 
-#include "kmpc.h"
+#include "kmpc_bench.h"
 
 int kmpc_replay(kmpc_t *c, const kmpc_real *Y, const kmpc_real *Yref, int T, kmpc_real *U, double *ns, int *codes)
 {

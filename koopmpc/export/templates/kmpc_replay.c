@@ -23,10 +23,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#include "kmpc.h"
-
-int kmpc_replay(kmpc_t *c, const kmpc_real *Y, const kmpc_real *Yref, int T, kmpc_real *U, double *ns, int *codes);
-double kmpc_clock_ghz(long n);
+#include "kmpc_bench.h"
 
 static kmpc_t ctl; /* all of the controller's memory, static */
 
